@@ -1,0 +1,59 @@
+# vo-adapt: the Makefile wraps the CLI and nothing more.
+# `make demo` and `make test` each bootstrap .venv on their own (torch pinned, installed first).
+
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed-stamp
+TORCH_VERSION := 2.13.0
+
+# Demo data lives under data/demo (ignored by git).
+DEMO := data/demo
+RAW ?= $(DEMO)/raw
+STORE10 ?= $(DEMO)/store_10hz.zarr
+RATE ?= 40
+IN ?= $(STORE10)
+OUT ?= $(DEMO)/store_$(RATE)hz.zarr
+REGIME ?= all
+STORE ?= $(STORE10)
+
+.PHONY: venv demo test test-fast upsample augment train bench clean-demo help
+
+help:
+	@echo "make demo      run the whole pipeline on generated fixture scenes"
+	@echo "make test      run the test suite (slow tests included)"
+	@echo "make upsample RATE=40 [IN=...] [OUT=...]"
+	@echo "make augment REGIME=blur [STORE=...]"
+	@echo "make train | make bench"
+
+venv: $(STAMP)
+
+# Re-install only when pyproject.toml changes; torch first, pinned, from the local wheel.
+$(STAMP): pyproject.toml
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	@$(BIN)/python -c "import torch, sys; sys.exit(torch.__version__.split('+')[0] != '$(TORCH_VERSION)')" 2>/dev/null \
+		|| $(BIN)/pip install --quiet "torch==$(TORCH_VERSION)"
+	$(BIN)/pip install --quiet -e ".[dev]"
+	@touch $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow"
+
+demo: $(STAMP)
+	$(BIN)/python pipelines/demo.py
+
+upsample: $(STAMP)
+	$(BIN)/vo-data upsample $(IN) $(OUT) --rate-hz $(RATE)
+
+augment: $(STAMP)
+	$(BIN)/vo-data augment $(STORE) --regime $(REGIME)
+
+bench: $(STAMP)
+	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
+
+clean-demo:
+	rm -rf $(DEMO)
