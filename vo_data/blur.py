@@ -1,0 +1,252 @@
+"""Motion blur from optical flow: a per-pixel line integral over the exposure, in linear intensity.
+
+Pure numpy/OpenCV, no I/O. Two steps, kept apart ("sample, then apply"):
+
+1. :func:`exposure_motion` turns the stored flows on both sides of a frame into the image-plane
+   displacement of every pixel during the exposure, ``motion_px`` (H,W,2) float32, centred on the
+   frame's stamp.
+2. :func:`motion_blur` averages the image along each pixel's own motion segment. A real sensor
+   integrates light, so the average is taken in LINEAR intensity: the 8-bit gamma-encoded image is
+   decoded (``(I/255)**gamma``), averaged, and re-encoded (``L**(1/gamma)``).
+
+OpenCV has no spatially varying line-integral filter (``filter2D`` applies one kernel to the whole
+image), so the integral is written here as ``n`` bilinear look-ups with ``cv2.remap``, one per tap,
+accumulated in place on a float32 image; ``n`` is the smallest count that keeps consecutive taps
+under half a pixel apart for the fastest pixel.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+from vo_data.errors import expect
+
+#: Largest distance between consecutive taps along a motion segment, in pixels (exclusive).
+MAX_TAP_SPACING_PX = 0.5
+
+
+def linear_lut(gamma: float) -> np.ndarray:
+    """Decode table for 8-bit gamma-encoded values: ``(u/255)**gamma``, (256,) float32 in [0, 1]."""
+    return ((np.arange(256, dtype=np.float64) / 255.0) ** gamma).astype(np.float32)
+
+
+def to_linear(image_u8: np.ndarray, gamma: float) -> np.ndarray:
+    """Gamma-decode an 8-bit image: same shape, float32 linear intensity in [0, 1]."""
+    return cv2.LUT(image_u8, linear_lut(gamma))
+
+
+def from_linear(linear: np.ndarray, gamma: float) -> np.ndarray:
+    """Gamma-encode linear intensity in [0, 1] to 8 bits, rounding to nearest (same shape, uint8)."""
+    encoded = np.power(np.maximum(linear, 0.0, dtype=np.float32), np.float32(1.0 / gamma))
+    return cv2.convertScaleAbs(encoded, alpha=255.0)  # rounds and saturates to [0, 255]
+
+
+def tap_count(max_motion_px: float) -> int:
+    """Taps ``n`` so that ``max_motion_px / (n - 1) < MAX_TAP_SPACING_PX``; 1 for no motion."""
+    if max_motion_px <= 0.0:
+        return 1
+    return int(math.floor(max_motion_px / MAX_TAP_SPACING_PX)) + 2
+
+
+def _check_motion(shape: tuple[int, ...], motion_px: np.ndarray) -> None:
+    expect(motion_px.ndim == 3 and motion_px.shape[:2] == shape[:2] and motion_px.shape[2] == 2,
+           f"motion_px: shape {motion_px.shape} does not match the image {shape}; expected (H,W,2)")
+
+
+def motion_blur_linear(linear: np.ndarray, motion_px: np.ndarray,
+                       border: int = cv2.BORDER_REPLICATE) -> np.ndarray:
+    """Average a linear-intensity image along each pixel's motion segment.
+
+    The mean of ``L`` over the segment ``x + s * motion(x)``, s in [-1/2, 1/2], by the trapezoidal
+    rule on the taps ``s_k = k/(n-1) - 1/2``, k = 0..n-1, with bilinear samples and
+    ``n = tap_count(max |motion|)`` (the same taps for every pixel, so consecutive taps are under
+    half a pixel apart everywhere). OpenCV quantises sample positions to 1/32 px.
+
+    Args:
+        linear: (H,W) or (H,W,C) float32 linear intensity.
+        motion_px: (H,W,2) float32 displacement (x = columns, y = rows) in pixels over the exposure,
+            centred on the frame.
+        border: OpenCV border mode for samples that fall outside the image.
+
+    Returns:
+        Same shape, float32. A copy of ``linear`` where no pixel moves.
+    """
+    _check_motion(linear.shape, motion_px)
+    linear = np.ascontiguousarray(linear, dtype=np.float32)
+    motion = np.ascontiguousarray(motion_px, dtype=np.float32)
+    if not np.isfinite(motion).all():
+        raise ValueError("motion_px holds non-finite values")
+    max_motion = float(np.sqrt(np.einsum("hwc,hwc->hw", motion, motion)).max(initial=0.0))
+    n = tap_count(max_motion)
+    if n == 1:
+        return linear.copy()
+    h, w = linear.shape[:2]
+    grid = np.empty((h, w, 2), np.float32)
+    grid[..., 0] = np.arange(w, dtype=np.float32)[None, :]
+    grid[..., 1] = np.arange(h, dtype=np.float32)[:, None]
+    # The sample map walks from x - motion/2 to x + motion/2 in n - 1 equal steps; updating it in
+    # place costs one pass per tap (float32 drift after 200 steps is ~1e-2 px, below OpenCV's 1/32).
+    step = motion / np.float32(n - 1)
+    sample_map = cv2.scaleAdd(motion, -0.5, grid)
+    acc = np.zeros_like(linear)
+    sample = np.empty_like(linear)
+    for k in range(n):
+        cv2.remap(linear, sample_map, None, cv2.INTER_LINEAR, dst=sample, borderMode=border)
+        if k in (0, n - 1):  # trapezoidal rule: the two end taps cover half a step each
+            cv2.scaleAdd(sample, 0.5, acc, dst=acc)
+        else:
+            cv2.add(acc, sample, dst=acc)
+        if k < n - 1:
+            cv2.add(sample_map, step, dst=sample_map)
+    acc *= np.float32(1.0 / (n - 1))
+    return acc
+
+
+def motion_blur(image_u8: np.ndarray, motion_px: np.ndarray, gamma: float = 2.2) -> np.ndarray:
+    """Motion-blur an 8-bit gamma-encoded image along per-pixel motion, integrating LINEAR intensity.
+
+    The image is decoded to linear intensity (``(I/255)**gamma``), averaged along each pixel's own
+    motion segment over the exposure (:func:`motion_blur_linear`, border replicated), and encoded
+    back (``L**(1/gamma)``, rounded): a sensor sums photons, not gamma-encoded values.
+
+    Args:
+        image_u8: (H,W) or (H,W,3) uint8, gamma-encoded.
+        motion_px: (H,W,2) float32 displacement in pixels over the exposure, centred on the frame
+            (see :func:`exposure_motion`).
+        gamma: display gamma of the encoding (> 0).
+
+    Returns:
+        Same shape, uint8. Exactly ``image_u8`` where the motion is zero everywhere; pixels with
+        zero motion keep their bytes.
+    """
+    expect(image_u8.dtype == np.uint8 and image_u8.ndim in (2, 3),
+           f"image: dtype {image_u8.dtype}, shape {image_u8.shape}; expected (H,W) or (H,W,3) uint8")
+    expect(gamma > 0, f"gamma = {gamma!r}; expected a value > 0")
+    _check_motion(image_u8.shape, motion_px)
+    if not np.any(motion_px):
+        return image_u8.copy()
+    blurred = motion_blur_linear(to_linear(image_u8, gamma), motion_px, cv2.BORDER_REPLICATE)
+    return from_linear(blurred, gamma).reshape(image_u8.shape)
+
+
+def invert_flow(flow_px: np.ndarray, valid: np.ndarray, iterations: int = 8,
+                tol_px: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
+    """Resample a flow a -> b, stored at a's pixels, onto b's pixels (the flow that arrives there).
+
+    Solves ``g(q) = f(q - g(q))`` by fixed-point iteration, bilinear look-ups of ``f`` with
+    ``cv2.remap``, starting from ``g = f(q)`` (smooth motion). A pixel is valid where the iteration
+    converged to within ``tol_px``, its source ``q - g`` lies inside the image, and all four
+    flow samples around the source are valid (no mixing across masked pixels). Disoccluded pixels
+    of b have no source and come out invalid.
+
+    Args:
+        flow_px: (H,W,2) float32 flow a -> b at a's pixels.
+        valid: (H,W) bool validity of ``flow_px``.
+        iterations: fixed-point iterations.
+        tol_px: convergence tolerance, pixels.
+
+    Returns:
+        (flow at b's pixels (H,W,2) float32, valid (H,W) bool).
+    """
+    h, w = valid.shape
+    flow = np.ascontiguousarray(flow_px, dtype=np.float32)
+    valid_f = valid.astype(np.float32)
+    grid = np.empty((h, w, 2), np.float32)
+    grid[..., 0] = np.arange(w, dtype=np.float32)[None, :]
+    grid[..., 1] = np.arange(h, dtype=np.float32)[:, None]
+    g = flow.copy()
+    for _ in range(iterations):
+        g = cv2.remap(flow, grid - g, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    src = grid - g
+    residual = cv2.remap(flow, src, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE) - g
+    # Bilinear validity of exactly 1 means all four neighbours are valid; the border counts as invalid.
+    support = cv2.remap(valid_f, src, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                        borderValue=0.0)
+    inside = ((src[..., 0] >= -0.5) & (src[..., 0] <= w - 0.5)
+              & (src[..., 1] >= -0.5) & (src[..., 1] <= h - 0.5))
+    ok = (inside & (support >= 1.0 - 1e-4) & (np.hypot(residual[..., 0], residual[..., 1]) <= tol_px)
+          & np.isfinite(g).all(axis=-1))
+    return g, ok
+
+
+def fill_invalid(motion_px: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Give each invalid pixel the motion of its nearest valid pixel (Euclidean); zeros if none valid.
+
+    Args:
+        motion_px: (H,W,2) float32.
+        valid: (H,W) bool.
+
+    Returns:
+        (H,W,2) float32 with no value taken from an invalid pixel.
+    """
+    if valid.all():
+        return motion_px
+    if not valid.any():
+        return np.zeros_like(motion_px)
+    rows, cols = ndimage.distance_transform_edt(~valid, return_distances=False, return_indices=True)
+    return motion_px[rows, cols]
+
+
+def exposure_motion(flow_prev: np.ndarray | None, flow_next: np.ndarray | None,
+                    mask_prev: np.ndarray | None, mask_next: np.ndarray | None,
+                    exposure_s: float, rate_hz: float) -> np.ndarray:
+    """Per-pixel image motion of frame i during an exposure centred on its stamp.
+
+    A stored flow spans one frame interval, ``1/rate_hz`` s, so at constant velocity the motion in
+    ``exposure_s / 2`` on each side of the stamp is ``flow * exposure_s * rate_hz / 2``:
+
+    - forward half: ``flow_next`` (i -> i+1, already at frame i's pixels);
+    - backward half: ``flow_prev`` (i-1 -> i, stored at frame i-1's pixels) resampled onto frame
+      i's pixels with :func:`invert_flow`; it is the motion that arrived at each pixel.
+
+    The sum of the halves is the displacement over the exposure; the blur segment is centred on the
+    pixel (the acceleration-induced offset of its centre is ignored). Where only one side is valid,
+    that side stands for both (constant velocity); where neither is, the pixel takes the motion
+    of its nearest valid pixel; with no valid flow at all the motion is zero.
+
+    Args:
+        flow_prev: (H,W,2) float32 flow i-1 -> i at frame i-1's pixels, or None (first frame).
+        flow_next: (H,W,2) float32 flow i -> i+1 at frame i's pixels, or None (last frame).
+        mask_prev, mask_next: (H,W) uint8 masks of those flows (0 valid; 1/10 occlusion,
+            100 out of view: invalid), or None for all valid.
+        exposure_s: exposure time in seconds (>= 0).
+        rate_hz: frame rate of the stored flow in Hz (> 0).
+
+    Returns:
+        motion_px (H,W,2) float32.
+    """
+    expect(exposure_s >= 0, f"exposure_s = {exposure_s!r}; expected a value >= 0")
+    expect(rate_hz > 0, f"rate_hz = {rate_hz!r}; expected a value > 0")
+    ref = flow_next if flow_next is not None else flow_prev
+    expect(ref is not None, "exposure_motion: need at least one of flow_prev, flow_next")
+    h, w = ref.shape[:2]
+    for name, f in (("flow_prev", flow_prev), ("flow_next", flow_next)):
+        expect(f is None or f.shape == (h, w, 2), f"{name}: shape {None if f is None else f.shape}; "
+               f"expected {(h, w, 2)}")
+    if exposure_s == 0:
+        return np.zeros((h, w, 2), np.float32)
+
+    def valid_of(flow: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
+        ok = np.isfinite(flow).all(axis=-1)
+        return ok if mask is None else ok & (mask == 0)
+
+    halves = []
+    if flow_next is not None:
+        f = np.asarray(flow_next, np.float32)
+        halves.append((f, valid_of(f, mask_next)))
+    if flow_prev is not None:
+        p = np.asarray(flow_prev, np.float32)
+        halves.append(invert_flow(p, valid_of(p, mask_prev)))
+    total = np.zeros((h, w, 2), np.float32)
+    count = np.zeros((h, w), np.float32)
+    for f, ok in halves:
+        total += np.where(ok[..., None], f, 0.0)
+        count += ok
+    valid = count > 0
+    mean_flow = total / np.maximum(count, 1.0)[..., None]
+    motion = (mean_flow * np.float32(exposure_s * rate_hz)).astype(np.float32)
+    return np.ascontiguousarray(fill_invalid(motion, valid), dtype=np.float32)
