@@ -1,0 +1,258 @@
+"""Static baselines: one parameter set for a whole run, from PSO or from the OpenVINS presets.
+
+The paper ("Baselines") compares the image-conditioned policy with static parameter selection:
+*PSO* optimises one (FAST threshold, patch size, RANSAC threshold) over the same reward as the RL
+policy on the training split, and the *OpenVINS* presets are the values OpenVINS ships.
+
+PSO library: nevergrad's ``ConfiguredPSO`` (Meta, maintained, an SPSO-2011 style PSO). It has an
+ask/tell interface, so the evaluations of one swarm generation run in our own process pool, and
+it draws every random number from the parametrization's seeded ``RandomState`` (same seed, same
+swarm). pyswarms has had no release since 2021; pymoo's PSO drives its own evaluation loop.
+
+The swarm moves in the action space [-1, 1]^3; an action becomes frontend parameters only through
+:func:`vo_rl.params.params_from_action` (the one mapping, shared with the env and the export),
+so the PSO result is a grid point of the paper's Table I. Because the grid is finite, many actions
+map to the same parameters: :func:`maximize_pso` memoises evaluations by a key (the grid indices
+for the reward objective), so a repeated grid point costs no second frontend run.
+
+Static presets (``static:NAME`` in ``vo-rl evaluate``):
+
+* ``static:openvins`` -- the OpenVINS defaults, FAST 20, patch 15 px, RANSAC 2.0 px;
+* ``static:euroc``, ``static:tum_vi``, ``static:uzhfpv...`` -- the fast thresholds of the dataset
+  presets in ``configs/frontend/NAME.yaml`` (patch 15 and RANSAC 2.0 px unless the file says
+  otherwise);
+* ``static:FAST,PATCH,RANSAC`` -- explicit values, e.g. ``static:30,21,1.5``;
+* ``static:PATH.yaml`` -- a preset file of one's own.
+
+Preset values are applied exactly as given (OpenVINS's 2.0 px is not on the paper's RANSAC grid,
+whose nearest values are 1.959 and 2.008 px): they are what OpenVINS runs.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Hashable, Sequence
+
+import numpy as np
+
+from vo_data.config import check_range
+from vo_data.errors import UserError
+
+#: OpenVINS library defaults (TrackKLT: fast 20, 15x15 window, 2.0 px pixel RANSAC threshold).
+OPENVINS_DEFAULTS = {"fast_threshold": 20, "patch_size": 15, "ransac_px": 2.0}
+#: Where the dataset presets live in a checkout (``configs/frontend/NAME.yaml``).
+PRESET_DIR = Path(__file__).resolve().parents[1] / "configs" / "frontend"
+
+
+# --------------------------------------------------------------------------------------------
+# PSO over [-1, 1]^3
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class PSOConfig:
+    """Particle swarm settings.
+
+    Attributes:
+        budget: objective evaluations the swarm may ask for (memoised repeats included).
+        particles: swarm size; one generation is ``particles`` evaluations run in parallel.
+        seed: seeds the swarm (initial positions, speeds, and the random factors of every move).
+        workers: processes evaluating a generation in parallel (1: in this process).
+        omega, phip, phig: inertia and cognitive/social factors (nevergrad's SPSO-2011 defaults).
+    """
+
+    budget: int = 120
+    particles: int = 12
+    seed: int = 0
+    workers: int = 2
+    omega: float = 0.5 / math.log(2.0)
+    phip: float = 0.5 + math.log(2.0)
+    phig: float = 0.5 + math.log(2.0)
+
+    def __post_init__(self) -> None:
+        check_range("particles", self.particles, 2, 10_000)
+        check_range("budget", self.budget, self.particles, 10_000_000)
+        check_range("workers", self.workers, 1, 1024)
+        check_range("seed", self.seed, 0, 2**32 - 1)
+        for name in ("omega", "phip", "phig"):
+            check_range(name, getattr(self, name), 0.0, 10.0)
+
+
+@dataclass(frozen=True)
+class PSOResult:
+    """Outcome of :func:`maximize_pso`.
+
+    Attributes:
+        best_action: (3,) float64 in [-1, 1], the best evaluated action.
+        best_reward: its objective value.
+        initial_best_reward, initial_mean_reward: best and mean over the initial swarm
+            (the first ``particles`` evaluations).
+        actions: (n, 3) every evaluated action in ask order.
+        rewards: (n,) their objective values.
+        n_unique: distinct memoisation keys evaluated (frontend runs actually done).
+    """
+
+    best_action: np.ndarray
+    best_reward: float
+    initial_best_reward: float
+    initial_mean_reward: float
+    actions: np.ndarray = field(repr=False)
+    rewards: np.ndarray = field(repr=False)
+    n_unique: int = 0
+
+
+def _call(objective: Callable[[np.ndarray], float], action: np.ndarray) -> float:
+    return float(objective(action))
+
+
+def maximize_pso(objective: Callable[[np.ndarray], float], cfg: PSOConfig, *,
+                 key: Callable[[np.ndarray], Hashable] | None = None,
+                 progress: Callable[[int, int, float], None] | None = None) -> PSOResult:
+    """Maximise ``objective`` over [-1, 1]^3 with nevergrad's PSO, a generation at a time.
+
+    Args:
+        objective: action (3,) float64 -> value (higher is better). With ``cfg.workers > 1`` it
+            must pickle (a module-level function or a dataclass instance) and is called in
+            spawned processes.
+        cfg: swarm settings.
+        key: memoisation key of an action (e.g. its grid indices); equal keys are evaluated once.
+        progress: called after each generation with (evaluations done, budget, best so far).
+
+    Returns:
+        The best action seen (the objective is deterministic, so the best evaluation is exact).
+    """
+    import nevergrad as ng
+
+    # Initial swarm uniform over the box (full-range sampling), initial speeds ~ N(0, 1/3) per axis,
+    # moves clipped to the box (so the grid's extreme values stay reachable).
+    param = ng.p.Array(shape=(3,)).set_mutation(sigma=1.0 / 3.0).set_bounds(
+        -1.0, 1.0, method="clipping", full_range_sampling=True)
+    param.random_state = np.random.RandomState(cfg.seed)
+    optimizer = ng.optimizers.ConfiguredPSO(popsize=cfg.particles, omega=cfg.omega, phip=cfg.phip,
+                                            phig=cfg.phig)(parametrization=param, budget=cfg.budget,
+                                                           num_workers=cfg.particles)
+    key = key or (lambda a: tuple(np.asarray(a, dtype=np.float64).tolist()))
+    cache: dict[Hashable, float] = {}
+    actions: list[np.ndarray] = []
+    rewards: list[float] = []
+    pool = None
+    if cfg.workers > 1:
+        import multiprocessing as mp
+
+        pool = ProcessPoolExecutor(max_workers=cfg.workers, mp_context=mp.get_context("spawn"))
+    try:
+        while len(actions) < cfg.budget:
+            n = min(cfg.particles, cfg.budget - len(actions))
+            cands = [optimizer.ask() for _ in range(n)]
+            acts = [np.clip(np.asarray(c.value, dtype=np.float64), -1.0, 1.0) for c in cands]
+            keys = [key(a) for a in acts]
+            todo: dict[Hashable, np.ndarray] = {}
+            for k, a in zip(keys, acts):
+                if k not in cache and k not in todo:
+                    todo[k] = a
+            if pool is None:
+                values = [_call(objective, a) for a in todo.values()]
+            else:
+                values = list(pool.map(_call, [objective] * len(todo), list(todo.values())))
+            for k, v in zip(todo, values):
+                if not math.isfinite(v):
+                    raise ValueError(f"objective returned {v} at action {todo[k].tolist()}")
+                cache[k] = v
+            for c, a, k in zip(cands, acts, keys):
+                optimizer.tell(c, -cache[k])  # nevergrad minimises
+                actions.append(a)
+                rewards.append(cache[k])
+            if progress is not None:
+                progress(len(actions), cfg.budget, max(rewards))
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    r = np.asarray(rewards)
+    best = int(np.argmax(r))  # first of ties: deterministic
+    init = r[: cfg.particles]
+    return PSOResult(best_action=actions[best], best_reward=float(r[best]),
+                     initial_best_reward=float(init.max()), initial_mean_reward=float(init.mean()),
+                     actions=np.stack(actions), rewards=r, n_unique=len(cache))
+
+
+# --------------------------------------------------------------------------------------------
+# Static presets
+# --------------------------------------------------------------------------------------------
+
+_EXPLICIT = re.compile(r"^\s*(\d+)\s*,\s*(\d+)\s*,\s*([0-9.eE+-]+)\s*$")
+
+
+def preset_names(preset_dir: Path = PRESET_DIR) -> list[str]:
+    """Names usable as ``static:NAME``: ``openvins`` plus every ``configs/frontend/*.yaml``."""
+    names = {"openvins"}
+    if preset_dir.is_dir():
+        names.update(p.stem for p in preset_dir.glob("*.yaml"))
+    return sorted(names)
+
+
+def _preset_from_mapping(data: Any, source: str) -> dict[str, Any]:
+    """fast/patch/ransac from a preset YAML mapping (keys at top level or under ``frontend:``)."""
+    if not isinstance(data, dict):
+        raise UserError(f"{source}: expected a mapping with fast_threshold; got {type(data).__name__}")
+    if "fast_threshold" not in data and isinstance(data.get("frontend"), dict):
+        data = data["frontend"]
+    if "fast_threshold" not in data:
+        raise UserError(f"{source}: no fast_threshold key; expected an OpenVINS preset "
+                        "(fast_threshold, optional patch_size, ransac_px)")
+    out = dict(OPENVINS_DEFAULTS)
+    for k in out:
+        if k in data:
+            out[k] = data[k]
+    return out
+
+
+def static_params(spec: str, preset_dir: Path = PRESET_DIR):
+    """The frontend parameters of a static method spec (without the ``static:`` prefix).
+
+    Args:
+        spec: ``openvins``, a preset name under ``configs/frontend/``, ``FAST,PATCH,RANSAC``,
+            or a path to a preset YAML file.
+
+    Returns:
+        ``FrontendParams`` with the preset's values (not snapped to the action grid).
+    """
+    import yaml
+
+    from vo_rl.params import FrontendParams
+
+    m = _EXPLICIT.match(spec)
+    if m:
+        values = {"fast_threshold": int(m[1]), "patch_size": int(m[2]), "ransac_px": float(m[3])}
+    elif spec == "openvins":
+        values = dict(OPENVINS_DEFAULTS)
+    else:
+        path = Path(spec) if spec.endswith((".yaml", ".yml")) else preset_dir / f"{spec}.yaml"
+        if not path.is_file():
+            raise UserError(f"static:{spec}: no such preset; expected one of "
+                            f"{preset_names(preset_dir)}, FAST,PATCH,RANSAC or a preset .yaml path")
+        try:
+            data = yaml.safe_load(path.read_text())
+        except yaml.YAMLError as e:
+            raise UserError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+        values = _preset_from_mapping(data, str(path))
+    return check_static(FrontendParams(fast_threshold=int(values["fast_threshold"]),
+                                       patch_size=int(values["patch_size"]),
+                                       ransac_px=float(values["ransac_px"])), f"static:{spec}")
+
+
+def check_static(params, where: str):
+    """Raise UserError unless the parameters are within the frontend's ranges (Table I)."""
+    from vo_rl.params import FAST_THRESHOLDS, PATCH_SIZES_PX, RANSAC_PX
+
+    check_range(f"{where}: fast_threshold", params.fast_threshold, int(FAST_THRESHOLDS[0]),
+                int(FAST_THRESHOLDS[-1]))
+    check_range(f"{where}: patch_size", params.patch_size, int(PATCH_SIZES_PX[0]),
+                int(PATCH_SIZES_PX[-1]))
+    if params.patch_size % 2 != 1:
+        raise UserError(f"{where}: patch_size = {params.patch_size}; expected an odd size")
+    check_range(f"{where}: ransac_px", params.ransac_px, 0.0, float(RANSAC_PX[-1]))
+    return params
+
