@@ -36,6 +36,78 @@ def _root(
     """Run `vo-data COMMAND --help` for the options of a command."""
 
 
+@app.command()
+def convert(
+    raw_root: str = typer.Argument(..., help="Raw TartanAirV2 data: a root of environments, one "
+                                   "environment, one Data_* folder or one trajectory folder."),
+    store: str = typer.Argument(..., help="Output Zarr v3 store: a local path or a URL zarr accepts "
+                                "(s3://..., memory://...). An existing store is resumed."),
+    workers: int = typer.Option(1, "--workers", min=1, help="Local dask worker processes "
+                                "(1: run in this process, no dask)."),
+    scheduler: str = typer.Option(None, "--scheduler", help="Address of a running dask scheduler "
+                                  "(tcp://host:8786) to use instead of a local cluster."),
+    intrinsics: str = typer.Option(None, "--intrinsics", help="fx,fy,cx,cy in pixels (default: the "
+                                   "90-degree TartanAir pinhole, fx = fy = W/2, cx = (W-1)/2, cy = (H-1)/2)."),
+    rate_hz: float = typer.Option(10.0, "--rate-hz", help="Frame rate of the raw data, Hz."),
+    chunk_frames: int = typer.Option(8, "--chunk-frames", help="Frames per chunk of the image arrays."),
+    camera: str = typer.Option("lcam_front", "--camera", help="Raw camera id to read."),
+) -> None:
+    """Stream every raw trajectory under RAW_ROOT into one chunked Zarr store (resumable)."""
+    from vo_data.stages.convert import ConvertConfig, convert as run_convert
+
+    values = None
+    if intrinsics is not None:
+        try:
+            values = tuple(float(v) for v in intrinsics.split(","))
+        except ValueError:
+            raise UserError(f"--intrinsics {intrinsics!r}: expected four numbers fx,fy,cx,cy") from None
+        if len(values) != 4:
+            raise UserError(f"--intrinsics {intrinsics!r}: {len(values)} values; expected four: fx,fy,cx,cy")
+    cfg = ConvertConfig(rate_hz=rate_hz, intrinsics=values, chunk_frames=chunk_frames, camera=camera)
+    report = run_convert(raw_root, store, cfg, workers=workers, scheduler=scheduler)
+    for f in report.failures:
+        print(f"vo-data: error: {f.error}", file=sys.stderr)
+    print(f"{store}: {report.count('converted')} converted, {report.count('skipped')} already complete, "
+          f"{report.count('failed')} failed")
+    if report.failures:
+        raise typer.Exit(UserError.exit_code)
+
+
+@app.command()
+def info(
+    store: str = typer.Argument(..., help="A vo-adapt Zarr store (path or URL)."),
+    as_json: bool = typer.Option(False, "--json", help="Print machine-readable JSON instead of tables."),
+) -> None:
+    """Summarise a store: trajectories, frames, rate, sizes, bytes on disk, compression, completeness."""
+    import json
+
+    from vo_data.inspect import print_summary, store_summary
+
+    summary = store_summary(store)
+    if as_json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print_summary(summary)
+
+
+@app.command()
+def validate(
+    store: str = typer.Argument(..., help="A vo-adapt Zarr store (path or URL)."),
+) -> None:
+    """Re-check every trajectory: shapes, dtypes, finite values, K, stamps, completeness.
+
+    Prints one line per fault and exits 1 when there is any (2 when STORE is not a store).
+    """
+    from vo_data.inspect import validate_store
+
+    faults = validate_store(store)
+    for f in faults:
+        print(f"fault: {f}")
+    if faults:
+        raise typer.Exit(1)
+    print(f"{store}: valid")
+
+
 def main() -> None:
     """Console entry point: user mistakes become one line on stderr and exit code 2."""
     try:

@@ -1,0 +1,265 @@
+"""Ingest: raw TartanAirV2 trajectories -> one chunked Zarr v3 store (the layout of vo_data.store).
+
+Per trajectory (one task, run in parallel over trajectories by :mod:`vo_data.parallel`):
+
+1. Validate before writing anything: modality folders, file counts (depth T, flow T-1), every
+   PNG's header size against frame 0's, the pose file (7 columns, finite, unit quaternions, one
+   row per frame). Any problem is a :class:`UserError` naming the file.
+2. ``begin_trajectory`` (re-creates a group an interrupted run left incomplete), write the poses
+   converted once from the NED body to OpenCV camera axes and ``stamp_s = i / rate_hz``.
+3. Stream the frames: decode ``chunk_frames`` frames of every modality, check them (channels,
+   size, finite), write them as whole chunks. Memory holds one block, whatever T is.
+4. Record the stage and mark the group complete, as the very last write.
+
+A complete trajectory converted with the same config is skipped, so a rerun after a crash or a
+SIGKILL redoes only the unfinished ones and the store ends up byte for byte as an uninterrupted run
+would have left it. A trajectory that fails (bad file) is reported with the file and the problem;
+the other trajectories are still converted (their tasks are independent), the failed one stays
+incomplete, and the run exits non-zero. Fix the file and rerun: only the failed ones are redone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from vo_data import __version__, store
+from vo_data.config import check_range, config_to_dict
+from vo_data.errors import UserError
+from vo_data.geometry import intrinsics_from_values, intrinsics_matrix, ned_body_to_opencv
+from vo_data.tartanair import (
+    DEFAULT_CAMERA,
+    RawTrajectory,
+    discover_trajectories,
+    png_size,
+    read_depth,
+    read_flow,
+    read_poses,
+    read_rgb,
+)
+
+STAGE = "convert"
+
+
+@dataclass(frozen=True)
+class ConvertConfig:
+    """What determines a converted trajectory's bytes (recorded in its ``stages`` attr).
+
+    Attributes:
+        rate_hz: frame rate of the raw data, Hz (TartanAirV2: 10).
+        intrinsics: (fx, fy, cx, cy) in pixels, or None for the 90-degree TartanAir pinhole
+            (fx = fy = W/2, cx = (W-1)/2, cy = (H-1)/2).
+        chunk_frames: frames per chunk of the image arrays (and per streamed block).
+        camera: raw camera id whose folders are read.
+    """
+
+    rate_hz: float = 10.0
+    intrinsics: tuple[float, float, float, float] | None = None
+    chunk_frames: int = store.DEFAULT_CHUNK_FRAMES
+    camera: str = DEFAULT_CAMERA
+
+    def __post_init__(self) -> None:
+        check_range("rate_hz", self.rate_hz, 0.0, None, lo_open=True)
+        check_range("chunk_frames", self.chunk_frames, 1, 4096)
+        if self.intrinsics is not None:
+            if len(self.intrinsics) != 4:
+                raise UserError(f"intrinsics = {self.intrinsics!r}: expected 4 values fx,fy,cx,cy")
+            fx, fy, cx, cy = self.intrinsics
+            check_range("intrinsics fx", fx, 0.0, None, lo_open=True)
+            check_range("intrinsics fy", fy, 0.0, None, lo_open=True)
+            check_range("intrinsics cx", cx)
+            check_range("intrinsics cy", cy)
+
+
+@dataclass(frozen=True)
+class ConvertTask:
+    """One trajectory to convert (picklable: travels to dask workers)."""
+
+    trajectory: RawTrajectory
+    store_url: str
+    config: ConvertConfig
+
+
+@dataclass(frozen=True)
+class TrajectoryOutcome:
+    """What happened to one trajectory: ``status`` is converted, skipped or failed."""
+
+    key: str
+    status: str
+    frames: int = 0
+    error: str = ""
+
+
+@dataclass
+class ConvertReport:
+    """The outcome of a whole run, in trajectory order."""
+
+    outcomes: list[TrajectoryOutcome] = field(default_factory=list)
+
+    @property
+    def failures(self) -> list[TrajectoryOutcome]:
+        return [o for o in self.outcomes if o.status == "failed"]
+
+    def count(self, status: str) -> int:
+        return sum(o.status == status for o in self.outcomes)
+
+
+def stage_config(config: ConvertConfig) -> dict:
+    """The JSON config recorded in the ``stages`` attr (everything that affects the bytes)."""
+    return config_to_dict(config)
+
+
+def _intrinsics(config: ConvertConfig, width: int, height: int) -> np.ndarray:
+    if config.intrinsics is None:
+        return intrinsics_matrix(width, height)
+    return intrinsics_from_values(*config.intrinsics)
+
+
+def _check_headers(paths: list[Path], hw: tuple[int, int], what: str) -> None:
+    """Every PNG's IHDR size equals frame 0's (cheap: 24 bytes per file, no decoding)."""
+    for p in paths:
+        if p.suffix != ".png":
+            continue
+        got = png_size(p)
+        if got != hw:
+            raise UserError(f"{p}: {what} is {got[1]}x{got[0]} pixels; expected {hw[1]}x{hw[0]} like "
+                            "frame 0's RGB image")
+
+
+def _check_depth_finite(depth: np.ndarray, path: Path) -> None:
+    if not np.isfinite(depth).all():
+        raise UserError(f"{path}: depth holds {int((~np.isfinite(depth)).sum())} non-finite value(s); "
+                        "expected finite depths in metres")
+
+
+def convert_trajectory(task: ConvertTask, progress: Callable[[int], None] | None = None) -> TrajectoryOutcome:
+    """Convert one raw trajectory into its group of the store (a task for :func:`run_tasks`).
+
+    Returns a failed outcome (with the one-line message) for a UserError instead of raising, so
+    the other trajectories of the run carry on.
+    """
+    traj, cfg = task.trajectory, task.config
+    try:
+        root = store.open_store(task.store_url, "r+")
+        if store.has_trajectory(root, traj.key):
+            group = root[traj.key]
+            if store.is_complete(group):
+                done = store.stage_record(group, STAGE)
+                if done is not None and done.get("config") != stage_config(cfg):
+                    raise UserError(f"{task.store_url}/{traj.key}: already converted with "
+                                    f"{done.get('config')}; expected the same options as now "
+                                    f"({stage_config(cfg)}); use a new store to convert differently")
+                return TrajectoryOutcome(traj.key, "skipped", int(group["stamp_s"].shape[0]))
+        n = _write_trajectory(root, traj, cfg, progress)
+        return TrajectoryOutcome(traj.key, "converted", n)
+    except UserError as e:
+        return TrajectoryOutcome(traj.key, "failed", 0, str(e))
+
+
+def _write_trajectory(root, traj: RawTrajectory, cfg: ConvertConfig,
+                      progress: Callable[[int], None] | None) -> int:
+    t = traj.validate()
+    if t < 2:
+        raise UserError(f"{traj.path}: {t} frame(s); "
+                        "expected at least 2 (flow needs a pair)")
+    rgb_paths, depth_paths, flow_paths = traj.rgb_paths(), traj.depth_paths(), traj.flow_paths()
+    hw = png_size(rgb_paths[0])
+    _check_headers(rgb_paths, hw, "RGB image")
+    _check_headers(depth_paths, hw, "depth image")
+    _check_headers(flow_paths, hw, "flow image")
+    T_world_body = read_poses(traj.pose_path(), expected_frames=t)
+    h, w = hw
+    K = _intrinsics(cfg, w, h)
+    attrs = {
+        "rate_hz": float(cfg.rate_hz), "width": w, "height": h, "K": K.tolist(), "camera": traj.camera,
+        "world_frame": store.WORLD_FRAME, "camera_axes": store.CAMERA_AXES,
+        "source": str(Path(traj.path).resolve()),
+    }
+    group = store.begin_trajectory(root, traj.key, attrs, store.base_arrays(t, h, w), cfg.chunk_frames)
+    store.write_frames(group, "T_world_cam", 0, ned_body_to_opencv(T_world_body))
+    store.write_frames(group, "stamp_s", 0, np.arange(t, dtype=np.float64) / float(cfg.rate_hz))
+
+    c = cfg.chunk_frames
+    for start, stop in store.iter_chunk_ranges(t, c):
+        rgb = np.empty((stop - start, h, w, 3), np.uint8)
+        depth = np.empty((stop - start, h, w), np.float32)
+        for j, i in enumerate(range(start, stop)):
+            rgb[j] = read_rgb(rgb_paths[i], hw)
+            depth[j] = read_depth(depth_paths[i], hw)
+            _check_depth_finite(depth[j], depth_paths[i])
+        fstop = min(stop, t - 1)
+        if fstop > start:
+            flow = np.empty((fstop - start, h, w, 2), np.float32)
+            mask = np.empty((fstop - start, h, w), np.uint8)
+            for j, i in enumerate(range(start, fstop)):
+                flow[j], mask[j] = read_flow(flow_paths[i], hw)
+            store.write_frames(group, "flow_px", start, flow)
+            store.write_frames(group, "flow_mask", start, mask)
+        store.write_frames(group, "rgb", start, rgb)
+        store.write_frames(group, "depth_m", start, depth)
+        if progress is not None:
+            progress(stop - start)
+    store.append_stage(group, STAGE, stage_config(cfg), __version__)
+    store.mark_complete(group)
+    return t
+
+
+def _progress_bar():
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    console = Console(stderr=True)
+    return Progress(TextColumn("convert"), BarColumn(), MofNCompleteColumn(), TextColumn("frames"),
+                    TimeRemainingColumn(), console=console, disable=not console.is_terminal, transient=True)
+
+
+def _check_url(store_url: str, workers: int, scheduler: str | None) -> str:
+    if store_url.startswith("memory://") and (workers > 1 or scheduler):
+        raise UserError(f"{store_url}: a memory:// store lives in one process; expected --workers 1 "
+                        "without --scheduler, or a path/URL every worker can reach")
+    if "://" not in store_url:
+        return str(Path(store_url).resolve())  # workers may run elsewhere: no relative paths
+    return store_url
+
+
+def convert(raw_root: str | Path, store_url: str | Path, config: ConvertConfig = ConvertConfig(), *,
+            workers: int = 1, scheduler: str | None = None, show_progress: bool = True) -> ConvertReport:
+    """Convert every trajectory under ``raw_root`` into the store at ``store_url``.
+
+    ``raw_root`` may be a root of environments, one environment, one ``Data_*`` folder or one
+    trajectory folder. Returns the per-trajectory outcomes; the caller decides how to report
+    failures (the CLI prints one line each and exits 2).
+
+    Raises:
+        UserError: no trajectories under ``raw_root``, or ``store_url`` is not a usable store.
+    """
+    from vo_data.parallel import run_tasks
+
+    url = _check_url(str(store_url), workers, scheduler)
+    trajs = discover_trajectories(Path(raw_root), camera=config.camera, validate=False)
+    store.create_store(url)  # also drops stale consolidated metadata before any worker writes
+    tasks = [ConvertTask(t, url, config) for t in trajs]
+    # Frame totals for the bar come from the RGB folders (missing folders count 0 and fail later).
+    totals = []
+    for t in trajs:
+        try:
+            totals.append(t.frame_count())
+        except UserError:
+            totals.append(0)
+    report = ConvertReport()
+    with _progress_bar() as bar:
+        bar_id = bar.add_task("convert", total=sum(totals) or None, visible=show_progress)
+        serial = scheduler is None and (workers == 1 or len(tasks) <= 1)
+
+        def on_done(i: int, outcome: TrajectoryOutcome) -> None:
+            if not serial or outcome.status != "converted":
+                bar.advance(bar_id, totals[i])
+
+        outcomes = run_tasks(convert_trajectory, tasks, workers=workers, scheduler=scheduler,
+                             on_done=on_done, progress=lambda n: bar.advance(bar_id, n))
+    report.outcomes = list(outcomes)
+    store.consolidate(url)
+    return report
