@@ -47,6 +47,18 @@ def test_pixels_without_motion_keep_their_bytes():
     assert not np.array_equal(out[:, 30:], img[:, 30:])
 
 
+@pytest.mark.parametrize("d_px", [0.05, 0.3, 4.2])  # 0.05: two taps
+def test_rgb_blur_is_per_channel_and_independent_of_band_height(d_px):
+    rng = np.random.default_rng(4)
+    linear = rng.random((37, 45, 3), dtype=np.float32)
+    motion = (rng.standard_normal((37, 45, 2)) * d_px).astype(np.float32)
+    ref = motion_blur_linear(linear, motion, band_rows=37)
+    for band_rows in (1, 5, 16):
+        assert np.array_equal(motion_blur_linear(linear, motion, band_rows=band_rows), ref)
+    for c in range(3):
+        assert np.array_equal(motion_blur_linear(np.ascontiguousarray(linear[..., c]), motion), ref[..., c])
+
+
 def test_tap_count_is_minimal_under_half_pixel_spacing():
     for length in [0.01, 0.3, 0.5, 0.99, 1.0, 6.3, 12.5, 100.0]:
         n = tap_count(length)

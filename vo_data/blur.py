@@ -17,6 +17,7 @@ under half a pixel apart for the fastest pixel.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import cv2
@@ -27,6 +28,9 @@ from vo_data.errors import expect
 
 #: Largest distance between consecutive taps along a motion segment, in pixels (exclusive).
 MAX_TAP_SPACING_PX = 0.5
+
+#: Working set per OpenCV thread that keeps one band of the blur in a core's L2 cache, bytes.
+_BAND_BYTES = 1 << 20
 
 
 def linear_lut(gamma: float) -> np.ndarray:
@@ -41,7 +45,7 @@ def to_linear(image_u8: np.ndarray, gamma: float) -> np.ndarray:
 
 def from_linear(linear: np.ndarray, gamma: float) -> np.ndarray:
     """Gamma-encode linear intensity in [0, 1] to 8 bits, rounding to nearest (same shape, uint8)."""
-    encoded = np.power(np.maximum(linear, 0.0, dtype=np.float32), np.float32(1.0 / gamma))
+    encoded = np.power(np.maximum(linear, np.float32(0.0)), np.float32(1.0 / gamma))
     return cv2.convertScaleAbs(encoded, alpha=255.0)  # rounds and saturates to [0, 255]
 
 
@@ -57,8 +61,26 @@ def _check_motion(shape: tuple[int, ...], motion_px: np.ndarray) -> None:
            f"motion_px: shape {motion_px.shape} does not match the image {shape}; expected (H,W,2)")
 
 
+@functools.lru_cache(maxsize=8)
+def _pixel_grid(h: int, w: int) -> np.ndarray:
+    """Read-only (h,w,2) float32 pixel coordinates (x = column, y = row)."""
+    grid = np.empty((h, w, 2), np.float32)
+    grid[..., 0] = np.arange(w, dtype=np.float32)[None, :]
+    grid[..., 1] = np.arange(h, dtype=np.float32)[:, None]
+    grid.flags.writeable = False
+    return grid
+
+
+def max_motion_px(motion_px: np.ndarray) -> float:
+    """Largest per-pixel displacement length of a (H,W,2) motion field, pixels."""
+    if motion_px.size == 0:
+        return 0.0
+    mx, my = cv2.split(np.ascontiguousarray(motion_px, dtype=np.float32))
+    return float(cv2.minMaxLoc(cv2.magnitude(mx, my))[1])
+
+
 def motion_blur_linear(linear: np.ndarray, motion_px: np.ndarray,
-                       border: int = cv2.BORDER_REPLICATE) -> np.ndarray:
+                       border: int = cv2.BORDER_REPLICATE, band_rows: int | None = None) -> np.ndarray:
     """Average a linear-intensity image along each pixel's motion segment.
 
     The mean of ``L`` over the segment ``x + s * motion(x)``, s in [-1/2, 1/2], by the trapezoidal
@@ -66,11 +88,16 @@ def motion_blur_linear(linear: np.ndarray, motion_px: np.ndarray,
     ``n = tap_count(max |motion|)`` (the same taps for every pixel, so consecutive taps are under
     half a pixel apart everywhere). OpenCV quantises sample positions to 1/32 px.
 
+    The output is built in bands of rows so that each band's sample map and sums stay in cache
+    (one ``cv2.remap`` per tap and band, reading the whole image); the bytes do not depend on the
+    band height.
+
     Args:
-        linear: (H,W) or (H,W,C) float32 linear intensity.
+        linear: (H,W) or (H,W,C) float32 linear intensity (>= 0).
         motion_px: (H,W,2) float32 displacement (x = columns, y = rows) in pixels over the exposure,
             centred on the frame.
         border: OpenCV border mode for samples that fall outside the image.
+        band_rows: rows per band; None picks about 1 MiB of working set per OpenCV thread.
 
     Returns:
         Same shape, float32. A copy of ``linear`` where no pixel moves.
@@ -80,30 +107,38 @@ def motion_blur_linear(linear: np.ndarray, motion_px: np.ndarray,
     motion = np.ascontiguousarray(motion_px, dtype=np.float32)
     if not np.isfinite(motion).all():
         raise ValueError("motion_px holds non-finite values")
-    max_motion = float(np.sqrt(np.einsum("hwc,hwc->hw", motion, motion)).max(initial=0.0))
-    n = tap_count(max_motion)
+    n = tap_count(max_motion_px(motion))
     if n == 1:
         return linear.copy()
     h, w = linear.shape[:2]
-    grid = np.empty((h, w, 2), np.float32)
-    grid[..., 0] = np.arange(w, dtype=np.float32)[None, :]
-    grid[..., 1] = np.arange(h, dtype=np.float32)[:, None]
-    # The sample map walks from x - motion/2 to x + motion/2 in n - 1 equal steps; updating it in
-    # place costs one pass per tap (float32 drift after 200 steps is ~1e-2 px, below OpenCV's 1/32).
-    step = motion / np.float32(n - 1)
-    sample_map = cv2.scaleAdd(motion, -0.5, grid)
-    acc = np.zeros_like(linear)
-    sample = np.empty_like(linear)
-    for k in range(n):
-        cv2.remap(linear, sample_map, None, cv2.INTER_LINEAR, dst=sample, borderMode=border)
-        if k in (0, n - 1):  # trapezoidal rule: the two end taps cover half a step each
-            cv2.scaleAdd(sample, 0.5, acc, dst=acc)
-        else:
-            cv2.add(acc, sample, dst=acc)
-        if k < n - 1:
+    channels = 1 if linear.ndim == 2 else linear.shape[2]
+    if band_rows is None:
+        band_rows = max(8, cv2.getNumThreads() * _BAND_BYTES // (w * (16 + 12 * channels)))
+    grid = _pixel_grid(h, w)
+    inv = 1.0 / (n - 1)
+    out = np.empty_like(linear)
+    for r0 in range(0, h, band_rows):
+        r1 = min(h, r0 + band_rows)
+        acc = out[r0:r1]
+        # The sample map walks from x - motion/2 to x + motion/2 in n - 1 equal steps, updated in
+        # place (float32 drift after 200 steps is ~1e-2 px, below OpenCV's 1/32 px positions).
+        step = motion[r0:r1] * np.float32(inv)
+        sample_map = cv2.scaleAdd(motion[r0:r1], -0.5, grid[r0:r1])
+        first = cv2.remap(linear, sample_map, None, cv2.INTER_LINEAR, borderMode=border)
+        sample = np.empty_like(first)
+        for k in range(1, n):
             cv2.add(sample_map, step, dst=sample_map)
-    acc *= np.float32(1.0 / (n - 1))
-    return acc
+            dst = acc if k == 1 and n > 2 else sample
+            cv2.remap(linear, sample_map, None, cv2.INTER_LINEAR, dst=dst, borderMode=border)
+            if 1 < k < n - 1:
+                cv2.add(acc, sample, dst=acc)
+        # Trapezoidal rule: interior taps weigh 1/(n-1), the two end taps half of that.
+        if n == 2:
+            cv2.addWeighted(first, 0.5, sample, 0.5, 0.0, dst=acc)
+        else:
+            cv2.add(first, sample, dst=sample)
+            cv2.addWeighted(acc, inv, sample, 0.5 * inv, 0.0, dst=acc)
+    return out
 
 
 def motion_blur(image_u8: np.ndarray, motion_px: np.ndarray, gamma: float = 2.2) -> np.ndarray:
@@ -133,15 +168,16 @@ def motion_blur(image_u8: np.ndarray, motion_px: np.ndarray, gamma: float = 2.2)
     return from_linear(blurred, gamma).reshape(image_u8.shape)
 
 
-def invert_flow(flow_px: np.ndarray, valid: np.ndarray, iterations: int = 8,
+def invert_flow(flow_px: np.ndarray, valid: np.ndarray, iterations: int = 5,
                 tol_px: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
     """Resample a flow a -> b, stored at a's pixels, onto b's pixels (the flow that arrives there).
 
     Solves ``g(q) = f(q - g(q))`` by fixed-point iteration, bilinear look-ups of ``f`` with
-    ``cv2.remap``, starting from ``g = f(q)`` (smooth motion). A pixel is valid where the iteration
-    converged to within ``tol_px``, its source ``q - g`` lies inside the image, and all four
-    flow samples around the source are valid (no mixing across masked pixels). Disoccluded pixels
-    of b have no source and come out invalid.
+    ``cv2.remap``, starting from ``g = f(q)`` (smooth motion; the error shrinks by the flow's
+    gradient, about 0.1 for camera motion, per iteration). A pixel is valid where the iteration
+    converged to within ``tol_px``, its source ``q - g`` lies inside the image, and all four flow
+    samples around the source are valid (no mixing across masked pixels). Disoccluded pixels of b
+    have no source and come out invalid.
 
     Args:
         flow_px: (H,W,2) float32 flow a -> b at a's pixels.
@@ -150,26 +186,27 @@ def invert_flow(flow_px: np.ndarray, valid: np.ndarray, iterations: int = 8,
         tol_px: convergence tolerance, pixels.
 
     Returns:
-        (flow at b's pixels (H,W,2) float32, valid (H,W) bool).
+        (flow at b's pixels (H,W,2) float32, finite everywhere; valid (H,W) bool).
     """
     h, w = valid.shape
-    flow = np.ascontiguousarray(flow_px, dtype=np.float32)
-    valid_f = valid.astype(np.float32)
-    grid = np.empty((h, w, 2), np.float32)
-    grid[..., 0] = np.arange(w, dtype=np.float32)[None, :]
-    grid[..., 1] = np.arange(h, dtype=np.float32)[:, None]
+    valid_u8 = valid.astype(np.uint8)
+    flow = cv2.copyTo(np.ascontiguousarray(flow_px, dtype=np.float32), valid_u8)  # 0 where invalid
+    grid = _pixel_grid(h, w)
     g = flow.copy()
+    src = np.empty_like(g)
     for _ in range(iterations):
-        g = cv2.remap(flow, grid - g, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    src = grid - g
-    residual = cv2.remap(flow, src, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE) - g
-    # Bilinear validity of exactly 1 means all four neighbours are valid; the border counts as invalid.
-    support = cv2.remap(valid_f, src, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                        borderValue=0.0)
-    inside = ((src[..., 0] >= -0.5) & (src[..., 0] <= w - 0.5)
-              & (src[..., 1] >= -0.5) & (src[..., 1] <= h - 0.5))
-    ok = (inside & (support >= 1.0 - 1e-4) & (np.hypot(residual[..., 0], residual[..., 1]) <= tol_px)
-          & np.isfinite(g).all(axis=-1))
+        cv2.subtract(grid, g, dst=src)
+        cv2.remap(flow, src, None, cv2.INTER_LINEAR, dst=g, borderMode=cv2.BORDER_REPLICATE)
+    cv2.subtract(grid, g, dst=src)
+    residual = cv2.remap(flow, src, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    cv2.subtract(residual, g, dst=residual)
+    # Bilinear validity of 1 means all four neighbours are valid; outside the image counts as invalid.
+    support = cv2.remap(valid_u8.astype(np.float32), src, None, cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    sx, sy = cv2.split(src)
+    rx, ry = cv2.split(residual)
+    ok = ((sx >= -0.5) & (sx <= w - 0.5) & (sy >= -0.5) & (sy <= h - 0.5)
+          & (support >= 1.0 - 1e-4) & (cv2.magnitude(rx, ry) <= tol_px))
     return g, ok
 
 
@@ -231,22 +268,23 @@ def exposure_motion(flow_prev: np.ndarray | None, flow_next: np.ndarray | None,
         return np.zeros((h, w, 2), np.float32)
 
     def valid_of(flow: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
-        ok = np.isfinite(flow).all(axis=-1)
+        ok = np.isfinite(flow[..., 0] + flow[..., 1])  # NaN and inf propagate through the sum
         return ok if mask is None else ok & (mask == 0)
 
     halves = []
     if flow_next is not None:
-        f = np.asarray(flow_next, np.float32)
-        halves.append((f, valid_of(f, mask_next)))
+        f = np.ascontiguousarray(flow_next, dtype=np.float32)
+        ok = valid_of(f, mask_next)
+        halves.append((cv2.copyTo(f, ok.view(np.uint8)), ok))  # zeros where invalid
     if flow_prev is not None:
-        p = np.asarray(flow_prev, np.float32)
+        p = np.ascontiguousarray(flow_prev, dtype=np.float32)
         halves.append(invert_flow(p, valid_of(p, mask_prev)))
     total = np.zeros((h, w, 2), np.float32)
     count = np.zeros((h, w), np.float32)
     for f, ok in halves:
-        total += np.where(ok[..., None], f, 0.0)
+        total += f if len(halves) == 1 else cv2.copyTo(f, ok.view(np.uint8))
         count += ok
     valid = count > 0
-    mean_flow = total / np.maximum(count, 1.0)[..., None]
-    motion = (mean_flow * np.float32(exposure_s * rate_hz)).astype(np.float32)
-    return np.ascontiguousarray(fill_invalid(motion, valid), dtype=np.float32)
+    motion = total
+    motion *= (np.float32(exposure_s * rate_hz) / np.maximum(count, np.float32(1.0)))[..., None]
+    return fill_invalid(motion, valid)
