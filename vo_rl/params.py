@@ -19,18 +19,10 @@ This module is the only place that knows the grids; everything else (env, PSO, e
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from vo_data.errors import UserError
-
-
-@dataclass(frozen=True)
-class FrontendParams:  # TEMPORARY: replaced by `from vo_rl.frontend import FrontendParams` when it lands
-    fast_threshold: int
-    patch_size: int
-    ransac_px: float
+from vo_rl.frontend.config import FrontendParams
 
 #: FAST score thresholds, (210,) int64.
 FAST_THRESHOLDS = np.arange(0, 210, dtype=np.int64)
