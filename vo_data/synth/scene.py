@@ -1,0 +1,284 @@
+"""Fixture scenes: a closed, textured room with textured boxes, ray-cast analytically in numpy.
+
+World frame: NED (x north, y east, z down). The room is the axis-aligned box
+``room_min <= p <= room_max`` (floor at ``z = room_max[2]``, ceiling at ``z = room_min[2]``);
+boxes stand on the floor (or reach the ceiling as pillars), optionally yawed about z. Each surface
+carries a :class:`Material` (a photographic texture tiled at a metric scale, tinted) and is lit by
+one point light (Lambertian, no shadows), so its appearance does not depend on the viewpoint.
+
+Surface ids: 0..5 are the room faces (-x, +x, -y, +y, ceiling -z, floor +z); box ``b`` face ``f``
+(same order, in the box's frame) is ``6 + 6 b + f``. A face's in-plane coordinates (texture s, t)
+are its two other axes in order (x face: y, z; y face: x, z; z face: x, y). Written by hand (a numba
+slab-test kernel) because the scenes are a few boxes and a mesh/BVH library would be a dependency
+for nothing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from vo_data.synth.textures import load_texture, sample
+
+N_ROOM_FACES = 6
+EDGE_SUPERSAMPLES = ((-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25))
+
+
+@dataclass(frozen=True)
+class Material:
+    """How a surface looks: ``texture`` tiled every ``tile_m`` metres, multiplied by ``tint`` (RGB)."""
+
+    texture: str
+    tile_m: float
+    tint: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    offset_m: tuple[float, float] = (0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class Box:
+    """An oriented box: ``center`` (3,) NED metres, ``half`` (3,) half extents in its own frame,
+    ``yaw_rad`` rotation about world z (down), ``material`` index into :attr:`Scene.materials`."""
+
+    center: tuple[float, float, float]
+    half: tuple[float, float, float]
+    yaw_rad: float
+    material: int
+
+    def rotation(self) -> np.ndarray:
+        """(3,3) R_world_box."""
+        c, s = np.cos(self.yaw_rad), np.sin(self.yaw_rad)
+        return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A room, its boxes, their materials and the light.
+
+    Attributes:
+        room_min, room_max: (3,) NED corners of the room (metres).
+        room_materials: 6 indices into ``materials`` for faces -x, +x, -y, +y, ceiling, floor.
+        boxes: the boxes.
+        materials: every material.
+        light_pos: (3,) NED position of the point light.
+        ambient: fraction of light that reaches every surface regardless of orientation.
+    """
+
+    room_min: tuple[float, float, float]
+    room_max: tuple[float, float, float]
+    room_materials: tuple[int, ...]
+    boxes: tuple[Box, ...]
+    materials: tuple[Material, ...]
+    light_pos: tuple[float, float, float]
+    ambient: float = 0.35
+
+    def surface_material(self, surface_id: int) -> Material:
+        """The material of a surface id."""
+        if surface_id < N_ROOM_FACES:
+            return self.materials[self.room_materials[surface_id]]
+        return self.materials[self.boxes[(surface_id - N_ROOM_FACES) // 6].material]
+
+
+@dataclass(frozen=True)
+class Hits:
+    """Ray-cast results for N rays: ``t`` (N,) ray parameter (z-depth for camera rays with
+    z-component 1), ``surface`` (N,) int ids, ``point`` (N,3) world, ``normal`` (N,3) world unit
+    normals facing the ray, ``st_m`` (N,2) in-plane surface coordinates (metres)."""
+
+    t: np.ndarray
+    surface: np.ndarray
+    point: np.ndarray
+    normal: np.ndarray
+    st_m: np.ndarray
+
+
+@njit(cache=True)
+def _cast_kernel(o: np.ndarray, d: np.ndarray, room_min: np.ndarray, room_max: np.ndarray,
+                 box_R: np.ndarray, box_c: np.ndarray, box_half: np.ndarray,
+                 t_out: np.ndarray, surf_out: np.ndarray, normal_out: np.ndarray,
+                 st_out: np.ndarray) -> None:
+    """Per ray: the room exit (slab test from inside), then every box entry (slab test in the box
+    frame from outside); keep the nearest; then the hit's facing normal and in-plane coordinates."""
+    n = d.shape[0]
+    n_boxes = box_c.shape[0]
+    ol = np.empty(3)
+    dl = np.empty(3)
+    for r in range(n):
+        ox, oy, oz = o[r, 0], o[r, 1], o[r, 2]
+        t = np.inf
+        face = 0
+        for a in range(3):
+            da = d[r, a]
+            if da > 0:
+                ta = (room_max[a] - o[r, a]) / da
+                if ta < t:
+                    t = ta
+                    face = 2 * a + 1
+            elif da < 0:
+                ta = (room_min[a] - o[r, a]) / da
+                if ta < t:
+                    t = ta
+                    face = 2 * a
+        surf = face
+        for b in range(n_boxes):
+            for a in range(3):  # box frame: R^T (p - c)
+                ol[a] = (box_R[b, 0, a] * (ox - box_c[b, 0]) + box_R[b, 1, a] * (oy - box_c[b, 1])
+                         + box_R[b, 2, a] * (oz - box_c[b, 2]))
+                dl[a] = box_R[b, 0, a] * d[r, 0] + box_R[b, 1, a] * d[r, 1] + box_R[b, 2, a] * d[r, 2]
+            t_near = -np.inf
+            t_far = np.inf
+            near_face = 0
+            miss = False
+            for a in range(3):
+                h = box_half[b, a]
+                if dl[a] == 0.0:
+                    if ol[a] < -h or ol[a] > h:
+                        miss = True
+                        break
+                    continue
+                t1 = (-h - ol[a]) / dl[a]
+                t2 = (h - ol[a]) / dl[a]
+                lo_t = min(t1, t2)
+                hi_t = max(t1, t2)
+                if lo_t > t_near:
+                    t_near = lo_t
+                    # moving towards -axis enters through the +half face (odd index)
+                    near_face = 2 * a + (1 if dl[a] < 0 else 0)
+                if hi_t < t_far:
+                    t_far = hi_t
+            if miss or t_near > t_far or t_near <= 1e-9 or t_near >= t:
+                continue
+            t = t_near
+            surf = N_ROOM_FACES + 6 * b + near_face
+        t_out[r] = t
+        surf_out[r] = surf
+        px, py, pz = ox + t * d[r, 0], oy + t * d[r, 1], oz + t * d[r, 2]
+        if surf < N_ROOM_FACES:
+            face = surf
+            local0, local1, local2 = px, py, pz
+        else:
+            b = (surf - N_ROOM_FACES) // 6
+            face = (surf - N_ROOM_FACES) % 6
+            qx, qy, qz = px - box_c[b, 0], py - box_c[b, 1], pz - box_c[b, 2]
+            local0 = box_R[b, 0, 0] * qx + box_R[b, 1, 0] * qy + box_R[b, 2, 0] * qz
+            local1 = box_R[b, 0, 1] * qx + box_R[b, 1, 1] * qy + box_R[b, 2, 1] * qz
+            local2 = box_R[b, 0, 2] * qx + box_R[b, 1, 2] * qy + box_R[b, 2, 2] * qz
+        axis = face // 2
+        sign = 1.0 if face % 2 == 1 else -1.0
+        if surf < N_ROOM_FACES:  # seen from inside the room: the normal faces inwards
+            for a in range(3):
+                normal_out[r, a] = -sign if a == axis else 0.0
+        else:  # outward normal of the box face, rotated to the world
+            for a in range(3):
+                normal_out[r, a] = box_R[b, a, axis] * sign
+        if axis == 0:
+            st_out[r, 0], st_out[r, 1] = local1, local2
+        elif axis == 1:
+            st_out[r, 0], st_out[r, 1] = local0, local2
+        else:
+            st_out[r, 0], st_out[r, 1] = local0, local1
+
+
+def cast_rays(scene: Scene, origin: np.ndarray, dirs: np.ndarray) -> Hits:
+    """Nearest surface hit by each ray ``origin + t * dirs`` (t > 0).
+
+    Args:
+        scene: the scene; the origin must lie inside the room and outside every box.
+        origin: (3,) or (N,3) world ray origins (NED metres).
+        dirs: (N,3) world ray directions (any length; ``t`` is in units of that length).
+    """
+    dirs = np.ascontiguousarray(dirs, dtype=np.float64)
+    n = dirs.shape[0]
+    o = np.ascontiguousarray(np.broadcast_to(np.asarray(origin, dtype=np.float64), (n, 3)))
+    nb = len(scene.boxes)
+    box_R = np.array([b.rotation() for b in scene.boxes]).reshape(nb, 3, 3)
+    box_c = np.array([b.center for b in scene.boxes], dtype=np.float64).reshape(nb, 3)
+    box_half = np.array([b.half for b in scene.boxes], dtype=np.float64).reshape(nb, 3)
+    t = np.empty(n)
+    surface = np.empty(n, dtype=np.int64)
+    normal = np.empty((n, 3))
+    st = np.empty((n, 2))
+    _cast_kernel(o, dirs, np.asarray(scene.room_min, dtype=np.float64),
+                 np.asarray(scene.room_max, dtype=np.float64), box_R, box_c, box_half,
+                 t, surface, normal, st)
+    return Hits(t, surface, o + t[:, None] * dirs, normal, st)
+
+
+def shade(scene: Scene, hits: Hits, footprint_m: np.ndarray) -> np.ndarray:
+    """(N,3) float32 linear RGB in [0, 1] of the hit points: texture x tint x Lambertian light."""
+    n = hits.t.shape[0]
+    rgb = np.zeros((n, 3), dtype=np.float32)
+    for sid in np.unique(hits.surface):
+        sel = np.nonzero(hits.surface == sid)[0]
+        mat = scene.surface_material(int(sid))
+        tex = load_texture(mat.texture)
+        st = hits.st_m[sel]
+        s = (st[:, 0] + mat.offset_m[0]) / mat.tile_m
+        t = (st[:, 1] + mat.offset_m[1]) / mat.tile_m
+        rgb[sel] = sample(tex, s, t, footprint_m[sel] / mat.tile_m) * np.asarray(mat.tint, np.float32)
+    to_light = np.asarray(scene.light_pos) - hits.point
+    dist = np.linalg.norm(to_light, axis=1)
+    lambert = np.clip(np.einsum("ij,ij->i", hits.normal, to_light) / np.maximum(dist, 1e-9), 0.0, 1.0)
+    r0 = 0.5 * float(np.linalg.norm(np.subtract(scene.room_max, scene.room_min)))
+    falloff = r0**2 / (r0**2 + dist**2)
+    light = scene.ambient + (1.0 - scene.ambient) * 1.6 * lambert * falloff
+    return rgb * np.clip(light, 0.0, 1.0).astype(np.float32)[:, None]
+
+
+def pixel_rays(K: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """(N,3) camera-frame (OpenCV) ray directions with z = 1 through pixel positions (u, v)."""
+    x = (np.asarray(u, dtype=np.float64) - K[0, 2]) / K[0, 0]
+    y = (np.asarray(v, dtype=np.float64) - K[1, 2]) / K[1, 1]
+    return np.stack([x, y, np.ones_like(x)], axis=1)
+
+
+def _render_rays(scene: Scene, T_world_cam: np.ndarray, rays_cam: np.ndarray, focal_px: float,
+                 ) -> tuple[np.ndarray, Hits]:
+    R, o = T_world_cam[:3, :3], T_world_cam[:3, 3]
+    dirs = rays_cam @ R.T
+    hits = cast_rays(scene, o, dirs)
+    ray_len = np.linalg.norm(dirs, axis=1)
+    cos_inc = np.abs(np.einsum("ij,ij->i", hits.normal, dirs)) / ray_len
+    # footprint of one pixel on the surface: distance / focal, stretched by obliquity (the major
+    # axis, as GPU mip selection does), so oblique surfaces blur rather than alias
+    footprint = hits.t * ray_len / focal_px / np.maximum(cos_inc, 0.05)
+    return shade(scene, hits, footprint), hits
+
+
+def render_view(scene: Scene, T_world_cam: np.ndarray, K: np.ndarray, width: int, height: int,
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Render one pinhole view.
+
+    Args:
+        scene: the scene.
+        T_world_cam: (4,4) camera-to-world pose, OpenCV camera axes, NED world.
+        K: (3,3) intrinsics; width, height: image size in pixels.
+    Returns:
+        rgb (H,W,3) uint8 and depth_m (H,W) float32 z-depth at pixel centres. Pixels on a surface
+        boundary are colour-supersampled (4 extra rays) so silhouettes are antialiased; depth is
+        always the centre ray's.
+    """
+    T_world_cam = np.asarray(T_world_cam, dtype=np.float64)
+    focal = float(np.sqrt(K[0, 0] * K[1, 1]))
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+    u, v = u.ravel(), v.ravel()
+    rgb, hits = _render_rays(scene, T_world_cam, pixel_rays(K, u, v), focal)
+    sid = hits.surface.reshape(height, width)
+    edge = np.zeros((height, width), dtype=bool)
+    dh = sid[1:, :] != sid[:-1, :]
+    dw = sid[:, 1:] != sid[:, :-1]
+    edge[1:, :] |= dh
+    edge[:-1, :] |= dh
+    edge[:, 1:] |= dw
+    edge[:, :-1] |= dw
+    idx = np.nonzero(edge.ravel())[0]
+    if idx.size:
+        acc = np.zeros((idx.size, 3), dtype=np.float32)
+        for off in EDGE_SUPERSAMPLES:
+            rays = pixel_rays(K, u[idx] + off[0], v[idx] + off[1])
+            acc += _render_rays(scene, T_world_cam, rays, focal)[0]
+        rgb[idx] = acc / len(EDGE_SUPERSAMPLES)
+    img = np.clip(np.rint(rgb * 255.0), 0, 255).astype(np.uint8).reshape(height, width, 3)
+    depth = hits.t.astype(np.float32).reshape(height, width)
+    return img, depth

@@ -1,0 +1,190 @@
+"""`vo-data synth`: write fixture trajectories to disk in the exact TartanAirV2 layout.
+
+``OUT_ROOT/<env>/Data_easy/P000/`` gets ``image_lcam_front/``, ``depth_lcam_front/``,
+``flow_lcam_front/`` (``000000_000001_flow.png`` ...) and ``pose_lcam_front.txt``, encoded by
+:mod:`vo_data.tartanair`, plus ``synth.json`` (the parameters; the one file a real download lacks,
+ignored by readers). Frame i is rendered at ``t = i / rate_hz`` seconds along the trajectory.
+
+Each trajectory is written into a hidden ``.P000.partial`` folder and renamed into place only when
+complete, so an interrupted run never leaves a trajectory that looks finished. Rerunning skips a
+trajectory whose ``synth.json`` matches the requested parameters (same seed, same bytes, so nothing
+to redo) and refuses to touch any other existing trajectory unless ``overwrite`` is set.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from vo_data import tartanair as ta
+from vo_data.config import check_range
+from vo_data.errors import UserError
+from vo_data.geometry import FLOW_OVER_THRESHOLD, FLOW_VALID
+from vo_data.synth.fixture import SYNTH_VERSION, Fixture, fixture
+
+SYNTH_MARKER = "synth.json"
+FLOW_MIN_PX = -ta.FLOW_OFFSET / ta.FLOW_SCALE  # the range a uint16 flow PNG can hold
+FLOW_MAX_PX = (65535 - ta.FLOW_OFFSET) / ta.FLOW_SCALE
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """Parameters of `vo-data synth`.
+
+    Attributes:
+        env: environment folder name (letters, digits, ``_ . -``).
+        trajectories: number of trajectories P000 .. P<N-1>.
+        frames: frames per trajectory (>= 2, so there is at least one flow pair).
+        size: square image size in pixels (intrinsics scale with it).
+        rate_hz: frame rate; frame i is rendered at i / rate_hz seconds.
+        seed: base seed; trajectory i of env is drawn from (seed, env, i).
+        difficulty: the ``Data_*`` folder name.
+        overwrite: replace existing trajectories written with other parameters (or not by synth).
+    """
+
+    env: str = "Fixture"
+    trajectories: int = 2
+    frames: int = 40
+    size: int = 128
+    rate_hz: float = 10.0
+    seed: int = 0
+    difficulty: str = "Data_easy"
+    overwrite: bool = False
+
+    def __post_init__(self) -> None:
+        if not _NAME.fullmatch(self.env):
+            raise UserError(f"env = {self.env!r} is not a valid folder name; expected letters, digits, "
+                            "'_', '.' or '-'")
+        if not (self.difficulty.startswith("Data_") and _NAME.fullmatch(self.difficulty)):
+            raise UserError(f"difficulty = {self.difficulty!r}; expected a folder name like Data_easy")
+        check_range("trajectories", self.trajectories, 1, 1000)
+        check_range("frames", self.frames, 2, 999_999)
+        check_range("size", self.size, 8, 4096)
+        check_range("rate_hz", self.rate_hz, 0.0, 1000.0, lo_open=True)
+        check_range("seed", self.seed, 0, 2**63 - 1)
+
+
+@dataclass
+class SynthReport:
+    """What a run did: trajectory folders written and skipped (already complete, same parameters)."""
+
+    written: list[Path] = field(default_factory=list)
+    skipped: list[Path] = field(default_factory=list)
+
+
+def trajectory_name(index: int) -> str:
+    """``P000`` for index 0."""
+    return f"P{index:03d}"
+
+
+def marker_content(cfg: SynthConfig, index: int) -> dict:
+    """The parameters recorded in a trajectory's ``synth.json`` (everything its bytes depend on)."""
+    return {"generator": "vo_data.synth", "synth_version": SYNTH_VERSION, "seed": cfg.seed,
+            "env": cfg.env, "index": index, "frames": cfg.frames, "size": cfg.size,
+            "rate_hz": cfg.rate_hz, "camera": ta.DEFAULT_CAMERA}
+
+
+def encodable_flow_mask(flow_px: np.ndarray, flow_mask: np.ndarray) -> np.ndarray:
+    """Mask codes with valid pixels whose flow a uint16 PNG cannot hold marked 200 (over threshold)."""
+    out = flow_mask.copy()
+    too_big = ((flow_px < FLOW_MIN_PX) | (flow_px > FLOW_MAX_PX)).any(axis=-1)
+    out[too_big & (flow_mask == FLOW_VALID)] = FLOW_OVER_THRESHOLD
+    return out
+
+
+def write_trajectory(fx: Fixture, frames: int, rate_hz: float, folder: Path, on_frame=None) -> None:
+    """Render ``frames`` frames of ``fx`` at ``rate_hz`` and write them into ``folder`` (TartanAir layout).
+
+    ``on_frame()`` is called after each frame (for progress).
+    """
+    cam = ta.DEFAULT_CAMERA
+    for sub in (ta.image_dir(cam), ta.depth_dir(cam), ta.flow_dir(cam)):
+        (folder / sub).mkdir(parents=True, exist_ok=True)
+    stamps_s = np.arange(frames, dtype=np.float64) / rate_hz
+    ta.write_poses(folder / ta.pose_file(cam), fx.body_pose_at(stamps_s))
+    prev = None
+    for i, t in enumerate(stamps_s):
+        T_world_cam = fx.pose_at(t)
+        rgb, depth_m = fx.render(T_world_cam)
+        ta.write_rgb(folder / ta.image_dir(cam) / ta.rgb_name(i, cam), rgb)
+        ta.write_depth(folder / ta.depth_dir(cam) / ta.depth_name(i, cam), depth_m)
+        if prev is not None:
+            flow_px, flow_mask = fx.flow(prev[0], T_world_cam, prev[1], depth_m)
+            ta.write_flow_png(folder / ta.flow_dir(cam) / ta.flow_name(i - 1, cam), flow_px,
+                              encodable_flow_mask(flow_px, flow_mask))
+        prev = (T_world_cam, depth_m)
+        if on_frame is not None:
+            on_frame()
+
+
+def _read_marker(folder: Path) -> dict | None:
+    try:
+        return json.loads((folder / SYNTH_MARKER).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def write_synth(out_root: Path, cfg: SynthConfig, progress: bool = True) -> SynthReport:
+    """Write ``cfg.trajectories`` fixture trajectories under ``out_root/<env>/<difficulty>/``.
+
+    Raises:
+        UserError: a trajectory folder exists with other parameters (or not from synth) and
+            ``cfg.overwrite`` is false; ``out_root`` is a file.
+    """
+    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn,
+                               TimeElapsedColumn, TimeRemainingColumn)
+
+    out_root = Path(out_root)
+    if out_root.exists() and not out_root.is_dir():
+        raise UserError(f"{out_root}: exists and is not a folder; expected an output folder")
+    base = out_root / cfg.env / cfg.difficulty
+    report = SynthReport()
+    todo = []
+    for i in range(cfg.trajectories):
+        final = base / trajectory_name(i)
+        if final.exists():
+            if _read_marker(final) == marker_content(cfg, i):
+                report.skipped.append(final)
+                continue
+            if not cfg.overwrite:
+                why = "written with other parameters" if _read_marker(final) else "not written by vo-data synth"
+                raise UserError(f"{final}: trajectory exists ({why}); expected a new folder, or pass "
+                                "--overwrite to replace it")
+        todo.append(i)
+    base.mkdir(parents=True, exist_ok=True)
+    columns = (SpinnerColumn(), TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+               TextColumn("frames"), TextColumn("{task.fields[fps]}"), TimeElapsedColumn(),
+               TextColumn("eta"), TimeRemainingColumn())
+    with Progress(*columns, disable=not progress, transient=False) as bar:
+        task = bar.add_task("synth", total=len(todo) * cfg.frames, fps="")
+        for i in todo:
+            final = base / trajectory_name(i)
+            partial = base / f".{final.name}.partial"
+            old = base / f".{final.name}.old"
+            for stale in (partial, old):
+                if stale.exists():
+                    shutil.rmtree(stale)
+            key = f"{cfg.env}/{cfg.difficulty}/{final.name}"
+            bar.update(task, description=f"synth {key}")
+
+            def tick() -> None:
+                bar.advance(task)
+                speed = bar.tasks[0].speed
+                bar.update(task, fps=f"{speed:.1f} fr/s" if speed else "")
+
+            write_trajectory(fixture(cfg.seed, cfg.env, i, cfg.size), cfg.frames, cfg.rate_hz, partial, tick)
+            (partial / SYNTH_MARKER).write_text(json.dumps(marker_content(cfg, i), indent=1) + "\n")
+            if final.exists():  # --overwrite: swap, then drop the old copy
+                final.rename(old)
+                partial.rename(final)
+                shutil.rmtree(old)
+            else:
+                partial.rename(final)
+            report.written.append(final)
+    return report
