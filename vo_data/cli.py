@@ -108,6 +108,38 @@ def validate(
     print(f"{store}: valid")
 
 
+@app.command()
+def synth(
+    out_root: str = typer.Argument(..., help="Output raw root; trajectories land in "
+                                   "OUT_ROOT/<env>/Data_easy/P000, P001, ..."),
+    env: str = typer.Option("Fixture", "--env", help="Environment folder name (also part of the seed)."),
+    trajectories: int = typer.Option(2, "--trajectories", help="Number of trajectories P000..P<N-1>."),
+    frames: int = typer.Option(40, "--frames", help="Frames per trajectory (>= 2)."),
+    size: int = typer.Option(128, "--size", help="Square image size in px (640 = TartanAirV2; "
+                             "fx = fy = size/2, cx = cy = (size-1)/2)."),
+    rate_hz: float = typer.Option(10.0, "--rate-hz", help="Frame rate: frame i is rendered at "
+                                  "i / rate_hz seconds along the trajectory."),
+    seed: int = typer.Option(0, "--seed", help="Seed; trajectory i of ENV is drawn from (seed, env, i). "
+                             "Same seed, same bytes."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing trajectories written "
+                                   "with other parameters (default: refuse; identical ones are skipped)."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Render fixture scenes (textured room + boxes) as raw trajectories in the TartanAirV2 layout.
+
+    Writes RGB, float32-in-RGBA depth, uint16 flow PNGs with mask codes and an NED pose file per
+    trajectory, each trajectory atomically. Trajectories already written with the same parameters
+    are skipped, so a rerun after an interruption finishes the job.
+    """
+    from vo_data.synth.writer import SynthConfig, write_synth
+
+    cfg = SynthConfig(env=env, trajectories=trajectories, frames=frames, size=size, rate_hz=rate_hz,
+                      seed=seed, overwrite=overwrite)
+    report = write_synth(out_root, cfg, progress=not quiet)
+    print(f"{out_root}: {len(report.written)} trajectories written, {len(report.skipped)} already "
+          f"complete (env {env}, {frames} frames, {size}x{size} px, {rate_hz:g} Hz, seed {seed})")
+
+
 def main() -> None:
     """Console entry point: user mistakes become one line on stderr and exit code 2."""
     try:
