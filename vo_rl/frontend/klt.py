@@ -1,0 +1,214 @@
+"""Pyramidal Lucas-Kanade tracking that counts its iterations (numba).
+
+Written by hand because ``cv2.calcOpticalFlowPyrLK`` does not report iteration counts, which
+the paper's runtime model needs (n_klt). The kernel follows OpenCV's ``LKTrackerInvoker``
+arithmetic so that both agree to a small fraction of a pixel:
+
+* per point and level, a window template of the previous level and its Scharr gradients,
+  sampled bilinearly with 14-bit integer weights (intensities kept x32, as OpenCV does);
+* the 2x2 structure tensor; a point whose minimum eigenvalue / (win*win) (after OpenCV's 2**-20
+  scaling) is below ``min_eig``, or whose determinant is < FLT_EPSILON, or whose window leaves
+  the padded level, is skipped at that level and *lost only if that happens at level 0*;
+* Gauss-Newton updates on the next level, stopping after ``max_iter`` updates, when the step
+  is <= ``eps`` px (COUNT|EPS), or on a +/- oscillation (then half the last step is undone);
+* coarse-to-fine from ``max_level`` with the initial guess scaled down (USE_INITIAL_FLOW), the
+  estimate doubled from level to level.
+
+One iteration is one computed update; ``iters[i]`` sums them over all levels for point i.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from vo_rl.frontend.pyramid import Pyramid
+
+_F32 = np.float32
+
+
+@njit(cache=True, nogil=True)
+def _lk_kernel(prev_img, prev_gx, prev_gy, next_img, offset, height, width, stride, pad,
+               max_level, prev_pts, next_pts, win, max_iter, eps_sq, min_eig, status, iters):
+    n = prev_pts.shape[0]
+    area = win * win
+    tmpl = np.empty(area, np.int32)
+    tgx = np.empty(area, np.int32)
+    tgy = np.empty(area, np.int32)
+    one = np.float32(1.0)
+    two = np.float32(2.0)
+    wscale = np.float32(1 << 14)
+    flt_scale = np.float32(1.0 / (1 << 20))
+    flt_eps = np.float32(1.1920928955078125e-07)
+    half = np.float32((win - 1) * 0.5)
+    min_eig_f = np.float32(min_eig)
+    area_f2 = np.float32(2 * area)
+    r9 = np.int32(1 << 8)
+    r14 = np.int32(1 << 13)
+    for i in range(n):
+        status[i] = 1
+        count = 0
+        ox = next_pts[i, 0]
+        oy = next_pts[i, 1]
+        for level in range(max_level, -1, -1):
+            lscale = np.float32(1.0 / (1 << level))
+            if level == max_level:
+                ox = ox * lscale
+                oy = oy * lscale
+            else:
+                ox = ox * two
+                oy = oy * two
+            h = height[level]
+            w = width[level]
+            s = stride[level]
+            base = offset[level] + pad * s + pad
+            px = prev_pts[i, 0] * lscale - half
+            py = prev_pts[i, 1] * lscale - half
+            ipx = np.int64(np.floor(px))
+            ipy = np.int64(np.floor(py))
+            if ipx < -win or ipx >= w or ipy < -win or ipy >= h:
+                if level == 0:
+                    status[i] = 0
+                continue
+            a = px - np.float32(ipx)
+            b = py - np.float32(ipy)
+            w00 = np.int32(np.rint((one - a) * (one - b) * wscale))
+            w01 = np.int32(np.rint(a * (one - b) * wscale))
+            w10 = np.int32(np.rint((one - a) * b * wscale))
+            w11 = np.int32(16384) - w00 - w01 - w10
+            sa11 = np.int64(0)
+            sa12 = np.int64(0)
+            sa22 = np.int64(0)
+            for y in range(win):
+                r0 = base + (ipy + y) * s + ipx
+                i0 = prev_img[r0:r0 + win + 1]
+                i1 = prev_img[r0 + s:r0 + s + win + 1]
+                gx0 = prev_gx[r0:r0 + win + 1]
+                gx1 = prev_gx[r0 + s:r0 + s + win + 1]
+                gy0 = prev_gy[r0:r0 + win + 1]
+                gy1 = prev_gy[r0 + s:r0 + s + win + 1]
+                t_row = tmpl[y * win:(y + 1) * win]
+                tx_row = tgx[y * win:(y + 1) * win]
+                ty_row = tgy[y * win:(y + 1) * win]
+                ra11 = 0
+                ra12 = 0
+                ra22 = 0
+                for x in range(win):
+                    iv = (np.int32(i0[x]) * w00 + np.int32(i0[x + 1]) * w01
+                          + np.int32(i1[x]) * w10 + np.int32(i1[x + 1]) * w11 + r9) >> 9
+                    gxv = (np.int32(gx0[x]) * w00 + np.int32(gx0[x + 1]) * w01
+                           + np.int32(gx1[x]) * w10 + np.int32(gx1[x + 1]) * w11 + r14) >> 14
+                    gyv = (np.int32(gy0[x]) * w00 + np.int32(gy0[x + 1]) * w01
+                           + np.int32(gy1[x]) * w10 + np.int32(gy1[x + 1]) * w11 + r14) >> 14
+                    t_row[x] = iv
+                    tx_row[x] = gxv
+                    ty_row[x] = gyv
+                    ra11 += gxv * gxv
+                    ra12 += gxv * gyv
+                    ra22 += gyv * gyv
+                sa11 += ra11
+                sa12 += ra12
+                sa22 += ra22
+            a11 = np.float32(sa11) * flt_scale
+            a12 = np.float32(sa12) * flt_scale
+            a22 = np.float32(sa22) * flt_scale
+            det = a11 * a22 - a12 * a12
+            mineig = (a22 + a11 - np.sqrt((a11 - a22) * (a11 - a22) + np.float32(4.0) * a12 * a12)) / area_f2
+            if mineig < min_eig_f or det < flt_eps:
+                if level == 0:
+                    status[i] = 0
+                continue
+            inv_det = one / det
+            nx = ox - half
+            ny = oy - half
+            pdx = np.float32(0.0)
+            pdy = np.float32(0.0)
+            for j in range(max_iter):
+                inx = np.int64(np.floor(nx))
+                iny = np.int64(np.floor(ny))
+                if inx < -win or inx >= w or iny < -win or iny >= h:
+                    if level == 0:
+                        status[i] = 0
+                    break
+                a = nx - np.float32(inx)
+                b = ny - np.float32(iny)
+                v00 = np.int32(np.rint((one - a) * (one - b) * wscale))
+                v01 = np.int32(np.rint(a * (one - b) * wscale))
+                v10 = np.int32(np.rint((one - a) * b * wscale))
+                v11 = np.int32(16384) - v00 - v01 - v10
+                sb1 = np.int64(0)
+                sb2 = np.int64(0)
+                for y in range(win):
+                    r0 = base + (iny + y) * s + inx
+                    j0 = next_img[r0:r0 + win + 1]
+                    j1 = next_img[r0 + s:r0 + s + win + 1]
+                    t_row = tmpl[y * win:(y + 1) * win]
+                    tx_row = tgx[y * win:(y + 1) * win]
+                    ty_row = tgy[y * win:(y + 1) * win]
+                    rb1 = 0
+                    rb2 = 0
+                    for x in range(win):
+                        jv = (np.int32(j0[x]) * v00 + np.int32(j0[x + 1]) * v01
+                              + np.int32(j1[x]) * v10 + np.int32(j1[x + 1]) * v11 + r9) >> 9
+                        diff = jv - t_row[x]
+                        rb1 += diff * tx_row[x]
+                        rb2 += diff * ty_row[x]
+                    sb1 += rb1
+                    sb2 += rb2
+                b1 = np.float32(sb1) * flt_scale
+                b2 = np.float32(sb2) * flt_scale
+                dx = (a12 * b2 - a22 * b1) * inv_det
+                dy = (a12 * b1 - a11 * b2) * inv_det
+                nx = nx + dx
+                ny = ny + dy
+                ox = nx + half
+                oy = ny + half
+                count += 1
+                if np.float64(dx) * np.float64(dx) + np.float64(dy) * np.float64(dy) <= eps_sq:
+                    break
+                if j > 0 and abs(dx + pdx) < 0.01 and abs(dy + pdy) < 0.01:
+                    ox = ox - dx * np.float32(0.5)
+                    oy = oy - dy * np.float32(0.5)
+                    break
+                pdx = dx
+                pdy = dy
+        next_pts[i, 0] = ox
+        next_pts[i, 1] = oy
+        iters[i] = count
+
+
+def track_klt(prev: Pyramid, nxt: Pyramid, prev_pts: np.ndarray, init_pts: np.ndarray | None,
+              win: int, max_level: int, max_iter: int = 30, eps: float = 0.01,
+              min_eig: float = 1e-4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Track points from ``prev`` to ``nxt`` (two pyramids of the same layout).
+
+    Args:
+        prev_pts: (N, 2) float32 positions in the previous level-0 image (px, x right, y down).
+        init_pts: (N, 2) initial guesses in the next image (None: ``prev_pts``).
+        win: window side in px (odd, 3..pad-1).
+        max_level: coarsest level used (<= levels present; see ``levels_for_window``).
+        max_iter, eps: COUNT|EPS termination per level (eps in px on the update step).
+        min_eig: OpenCV's minEigThreshold.
+
+    Returns:
+        next_pts (N, 2) float32, status (N,) bool (False: lost at level 0), iters (N,) int32
+        (updates summed over levels).
+    """
+    if prev.offset.shape != nxt.offset.shape or not np.array_equal(prev.offset, nxt.offset) \
+            or prev.pad != nxt.pad:
+        raise ValueError("pyramids differ in layout")
+    if not 3 <= win < prev.pad:
+        raise ValueError(f"window {win} must be in [3, {prev.pad - 1}]")
+    if not 0 <= max_level < prev.n_levels:
+        raise ValueError(f"max_level {max_level} outside the {prev.n_levels} levels present")
+    p0 = np.ascontiguousarray(prev_pts, dtype=np.float32).reshape(-1, 2)
+    p1 = np.array(p0 if init_pts is None else init_pts, dtype=np.float32, copy=True).reshape(-1, 2)
+    if p1.shape != p0.shape:
+        raise ValueError(f"init_pts {p1.shape} does not match prev_pts {p0.shape}")
+    status = np.empty(p0.shape[0], np.uint8)
+    iters = np.empty(p0.shape[0], np.int32)
+    eps_c = min(max(float(eps), 0.0), 10.0)
+    _lk_kernel(prev.img, prev.gx, prev.gy, nxt.img, prev.offset, prev.height, prev.width,
+               prev.stride, prev.pad, int(max_level), p0, p1, int(win), int(max_iter),
+               eps_c * eps_c, float(min_eig), status, iters)
+    return p1, status.astype(bool), iters

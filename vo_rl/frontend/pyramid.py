@@ -1,0 +1,135 @@
+"""Padded image pyramids with Scharr gradients, laid out flat for the numba KLT kernel.
+
+Level 0 is the (equalised) frame, level k+1 is ``cv2.pyrDown`` of level k with size
+``((w+1)//2, (h+1)//2)``: the same images ``cv2.buildOpticalFlowPyramid`` makes. Every level is
+stored with a ``pad``-pixel border, reflect-101 for the image (what OpenCV pads its pyramid
+with) and zero for the gradients (OpenCV's constant border on the derivative buffer), so the
+kernel can read a window hanging up to ``pad - 1`` px over the image edge without checks.
+Gradients are ``cv2.Scharr`` (CV_16S, reflect-101), which equals OpenCV's internal
+``calcSharrDeriv`` used by ``calcOpticalFlowPyrLK``.
+
+All levels sit in one flat buffer per quantity (``img`` uint8, ``gx``/``gy`` int16); level ``k``
+occupies ``[offset[k], offset[k] + (height[k] + 2 pad) * stride[k])`` with
+``stride[k] = width[k] + 2 pad``. A frontend keeps the previous frame's pyramid (with its
+gradients) and reuses the buffers of the one before, so no frame builds a pyramid twice.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+# Largest KLT window (41) + 1 for the bilinear neighbour, rounded up.
+DEFAULT_PAD = 48
+MIN_LEVEL_SIZE = 4  # levels not larger than the smallest window (3) are never used
+
+
+def level_sizes(width: int, height: int, max_level: int) -> list[tuple[int, int]]:
+    """(width, height) of levels 0..L, stopping at max_level or before a level < MIN_LEVEL_SIZE."""
+    sizes = [(int(width), int(height))]
+    w, h = int(width), int(height)
+    while len(sizes) <= max_level:
+        w, h = (w + 1) // 2, (h + 1) // 2
+        if w < MIN_LEVEL_SIZE or h < MIN_LEVEL_SIZE:
+            break
+        sizes.append((w, h))
+    return sizes
+
+
+def levels_for_window(width: int, height: int, win: int, max_level: int) -> int:
+    """OpenCV's effective maxLevel for a window: the last level whose successor is still > win.
+
+    Mirrors ``cv2.buildOpticalFlowPyramid``'s return value (and hence what
+    ``calcOpticalFlowPyrLK`` uses when given plain images).
+    """
+    w, h = int(width), int(height)
+    for level in range(max_level + 1):
+        w, h = (w + 1) // 2, (h + 1) // 2
+        if w <= win or h <= win:
+            return level
+    return max_level
+
+
+@dataclass
+class Pyramid:
+    """Flat padded pyramid of one frame (see the module docstring for the layout)."""
+
+    img: np.ndarray  # (total,) uint8
+    gx: np.ndarray  # (total,) int16, d/dx Scharr (x32 of the intensity gradient)
+    gy: np.ndarray  # (total,) int16
+    offset: np.ndarray  # (L,) int64
+    height: np.ndarray  # (L,) int64, unpadded
+    width: np.ndarray  # (L,) int64, unpadded
+    stride: np.ndarray  # (L,) int64
+    pad: int
+
+    @property
+    def n_levels(self) -> int:
+        return int(self.offset.shape[0])
+
+    def _block(self, flat: np.ndarray, k: int) -> np.ndarray:
+        o, s = int(self.offset[k]), int(self.stride[k])
+        h = int(self.height[k]) + 2 * self.pad
+        return flat[o:o + h * s].reshape(h, s)
+
+    def level(self, k: int) -> np.ndarray:
+        """Level k image (h, w) uint8, a view without the border."""
+        p = self.pad
+        return self._block(self.img, k)[p:-p, p:-p]
+
+    def grad(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Level k Scharr gradients (gx, gy), each (h, w) int16 views without the border."""
+        p = self.pad
+        return self._block(self.gx, k)[p:-p, p:-p], self._block(self.gy, k)[p:-p, p:-p]
+
+
+def allocate_pyramid(width: int, height: int, max_level: int, pad: int = DEFAULT_PAD) -> Pyramid:
+    """Zeroed buffers for a pyramid of a (height, width) frame."""
+    sizes = level_sizes(width, height, max_level)
+    offs, hs, ws, ss = [], [], [], []
+    total = 0
+    for w, h in sizes:
+        offs.append(total)
+        hs.append(h)
+        ws.append(w)
+        ss.append(w + 2 * pad)
+        total += (h + 2 * pad) * (w + 2 * pad)
+    as64 = lambda v: np.asarray(v, dtype=np.int64)  # noqa: E731
+    return Pyramid(np.zeros(total, np.uint8), np.zeros(total, np.int16), np.zeros(total, np.int16),
+                   as64(offs), as64(hs), as64(ws), as64(ss), int(pad))
+
+
+def build_pyramid(image_u8: np.ndarray, max_level: int, pad: int = DEFAULT_PAD,
+                  out: Pyramid | None = None) -> Pyramid:
+    """Fill (or allocate) the padded pyramid and gradients of one grey frame.
+
+    Args:
+        image_u8: (H, W) uint8 frame (already equalised).
+        max_level: highest level wanted (fewer if the image gets too small).
+        pad: border in px on every level; must exceed the largest KLT window.
+        out: a pyramid of the same size and layout to overwrite (its zero gradient borders
+            are kept), else a new one is allocated.
+    """
+    if image_u8.ndim != 2 or image_u8.dtype != np.uint8:
+        raise ValueError(f"image must be (H, W) uint8, got {image_u8.shape} {image_u8.dtype}")
+    h, w = image_u8.shape
+    n = len(level_sizes(w, h, max_level))
+    if (out is None or out.pad != pad or out.n_levels != n
+            or int(out.width[0]) != w or int(out.height[0]) != h):
+        out = allocate_pyramid(w, h, max_level, pad)
+    p = pad
+    prev = None
+    for k in range(n):
+        block = out._block(out.img, k)
+        if k == 0:
+            src = image_u8
+        else:
+            src = cv2.pyrDown(prev, dstsize=(int(out.width[k]), int(out.height[k])))
+        cv2.copyMakeBorder(src, p, p, p, p, cv2.BORDER_REFLECT_101, dst=block)
+        gx, gy = out.grad(k)
+        cv2.Scharr(src, cv2.CV_16S, 1, 0, dst=gx)
+        cv2.Scharr(src, cv2.CV_16S, 0, 1, dst=gy)
+        prev = src
+    return out

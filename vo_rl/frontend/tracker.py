@@ -1,0 +1,255 @@
+"""The OpenVINS-style monocular KLT frontend with per-frame parameters and measured counters.
+
+Usage::
+
+    fe = KLTFrontend(FrontendConfig(), K)          # K: (3, 3) pinhole intrinsics, px
+    for gray in frames:                            # (H, W) uint8, same size every frame
+        res = fe.update(gray, FrontendParams(fast_threshold=20, patch_size=15, ransac_px=2.0))
+    fe.reset()                                     # back to the state of a new frontend
+
+One ``update(gray_t, params)`` (OpenVINS TrackKLT::feed_monocular, monocular, no mask):
+
+1. ``equalise``: histogram equalisation (``config.histogram``).
+2. ``pyramid``: padded pyramid and Scharr gradients of the equalised frame
+   (``config.pyr_levels`` as OpenCV maxLevel); kept for the next update, so every frame's
+   pyramid is built once.
+3. If there are no live tracks (first update, after ``reset()``, or after every track was
+   lost): ``detect`` on the *current* frame (grid FAST, see ``fast_grid``); the detections
+   become live tracks born at this update, nothing is tracked, counters are 0.
+4. Otherwise:
+   a. ``detect``: top up on the *previous* frame: prune the live tracks (border, min distance:
+      pruned tracks are dropped for good), then grid FAST with ``params.fast_threshold``; new
+      tracks are born on the previous frame at their refined corner.
+   b. ``klt``: pyramidal LK from the previous to the current pyramid for all those points
+      (pruned tracks + new ones), initial guess = previous position, window
+      ``params.patch_size``, levels ``min(pyr_levels, OpenCV's limit for that window)``.
+   c. ``ransac``: if at least ``config.ransac_min_points`` points went into KLT, RANSAC
+      fundamental matrix on all of them (KLT failures included, as OpenVINS does) in normalised
+      coordinates ``((u - cx) / fx, (v - cy) / fy)`` with threshold
+      ``params.ransac_px / max(fx, fy)`` and ``config.ransac_confidence``; else skipped.
+   d. A track survives if KLT status, RANSAC inlier (or RANSAC skipped) and its new position is
+      inside the image (``x >= 0, y >= 0, int(x) < W, int(y) < H``).
+
+Deviations from OpenVINS, on purpose: OpenVINS resets all tracks when fewer than 10 points
+reach ``perform_matching`` (FRONTEND.md instead skips RANSAC and keeps KLT's verdict: done
+here), OpenCV runs LMedS instead of RANSAC for 10..14 points (RANSAC here), and OpenVINS builds
+each pyramid with one fixed window while here the level count follows the current window.
+
+UpdateResult (one per update; N = live tracks after the update, in id order of birth):
+
+* ``ids`` (N,) int64: track ids from a counter that starts at 0 and only grows (``reset()``
+  restarts it: ids are unique between resets).
+* ``pts`` (N, 2) float32: current position (x right, y down, px, pixel centres at integers).
+* ``ages`` (N,) int32: updates since the track's first observation; 0 for tracks born on the
+  current frame (step 3), 1 for a track detected on the previous frame and tracked to this one.
+* ``prev_pts`` (N, 2) float32: position in the previous frame (for new tracks, their refined
+  corner there); NaN for tracks born on the current frame (only in step-3 updates, where all
+  rows are NaN). ``pts - prev_pts`` is the measured flow for EPE against ground truth.
+* ``n_features``: points handed to KLT (pruned live tracks + new detections); in a step-3
+  update, the number of detections.
+* ``n_tracked``: tracks carried from the previous to this frame (rows with finite
+  ``prev_pts``); 0 in a step-3 update.
+* ``n_detected``: corners added this update (on the previous frame in step 4, current in 3).
+* ``n_klt``: KLT iterations (computed updates) summed over all points and pyramid levels.
+* ``n_ransac``: RANSAC iterations executed (0 when skipped).
+* ``N_ransac``: correspondences given to RANSAC (0 when skipped).
+* ``n_lost_klt``, ``n_lost_ransac``, ``n_lost_border``: points dropped in 4d by each test
+  (a point failing several counts under the first of KLT, RANSAC, border).
+* ``klt_levels``: coarsest pyramid level used by KLT (-1 if KLT did not run).
+* ``detected_on_current``: True for a step-3 update.
+* ``timings_s``: wall seconds per section: ``equalise``, ``pyramid``, ``detect``, ``klt``,
+  ``ransac`` (0.0 when a section did not run) and ``total`` (the whole call).
+* ``params``: the FrontendParams applied.
+* ``frame_index``: updates since the last reset, this one included, minus 1 (0 for the first).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from vo_rl.frontend.config import FrontendConfig, FrontendParams, HistogramMethod
+from vo_rl.frontend.fast_grid import GridDetector
+from vo_rl.frontend.klt import track_klt
+from vo_rl.frontend.pyramid import Pyramid, build_pyramid, levels_for_window
+from vo_rl.frontend.ransac import ransac_fundamental
+
+SECTIONS = ("equalise", "pyramid", "detect", "klt", "ransac", "total")
+
+
+@dataclass(frozen=True)
+class UpdateResult:
+    """What one frontend update produced; see the module docstring for every field."""
+
+    ids: np.ndarray
+    pts: np.ndarray
+    ages: np.ndarray
+    prev_pts: np.ndarray
+    n_features: int
+    n_tracked: int
+    n_detected: int
+    n_klt: int
+    n_ransac: int
+    N_ransac: int
+    n_lost_klt: int
+    n_lost_ransac: int
+    n_lost_border: int
+    klt_levels: int
+    detected_on_current: bool
+    timings_s: dict[str, float] = field(repr=False)
+    params: FrontendParams
+    frame_index: int
+
+
+class KLTFrontend:
+    """OpenVINS-style monocular KLT frontend; see the module docstring.
+
+    Args:
+        config: fixed settings.
+        K: (3, 3) camera matrix in px (fx = K[0, 0], fy = K[1, 1], cx = K[0, 2], cy = K[1, 2]);
+            images are assumed undistorted.
+    """
+
+    def __init__(self, config: FrontendConfig, K: np.ndarray) -> None:
+        K = np.asarray(K, dtype=np.float64)
+        if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise ValueError(f"K must be a finite (3, 3) camera matrix with fx, fy > 0, got {K!r}")
+        self.config = config
+        self.K = K
+        self._fx, self._fy, self._cx, self._cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        self._detector = GridDetector(config)
+        self._clahe = (cv2.createCLAHE(config.clahe_clip_limit, (config.clahe_tiles,) * 2)
+                       if config.histogram is HistogramMethod.CLAHE else None)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget all tracks, the previous frame and the id counter."""
+        self._frame = -1
+        self._next_id = 0
+        self._prev_pyr: Pyramid | None = None
+        self._spare_pyr: Pyramid | None = None
+        self._prev_eq: np.ndarray | None = None
+        self._pts = np.zeros((0, 2), np.float32)
+        self._ids = np.zeros(0, np.int64)
+        self._birth = np.zeros(0, np.int64)
+        self._shape: tuple[int, int] | None = None
+
+    @property
+    def n_live(self) -> int:
+        """Number of live tracks."""
+        return int(self._ids.shape[0])
+
+    def _equalise(self, gray: np.ndarray) -> np.ndarray:
+        method = self.config.histogram
+        if method is HistogramMethod.HISTOGRAM:
+            return cv2.equalizeHist(gray)
+        if method is HistogramMethod.CLAHE:
+            return self._clahe.apply(gray)
+        return np.ascontiguousarray(gray)
+
+    def _new_ids(self, n: int) -> np.ndarray:
+        ids = np.arange(self._next_id, self._next_id + n, dtype=np.int64)
+        self._next_id += n
+        return ids
+
+    def update(self, gray_u8: np.ndarray, params: FrontendParams) -> UpdateResult:
+        """Process one (H, W) uint8 grey frame with the given parameters."""
+        t_start = time.perf_counter()
+        if not isinstance(params, FrontendParams):
+            raise TypeError(f"params must be FrontendParams, got {type(params).__name__}")
+        gray = np.asarray(gray_u8)
+        if gray.ndim != 2 or gray.dtype != np.uint8:
+            raise ValueError(f"frame must be (H, W) uint8, got {gray.shape} {gray.dtype}")
+        if self._shape is not None and gray.shape != self._shape:
+            raise ValueError(f"frame size changed from {self._shape} to {gray.shape}; call reset()")
+        cfg = self.config
+        times = dict.fromkeys(SECTIONS, 0.0)
+        self._frame += 1
+        self._shape = gray.shape
+        h, w = gray.shape
+
+        t = time.perf_counter()
+        eq = self._equalise(gray)
+        times["equalise"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        pyr = build_pyramid(eq, cfg.pyr_levels, out=self._spare_pyr)
+        times["pyramid"] = time.perf_counter() - t
+
+        n_klt = n_ransac = N_ransac = 0
+        lost_klt = lost_ransac = lost_border = 0
+        klt_levels = -1
+        if self.n_live == 0:
+            t = time.perf_counter()
+            keep, new_pts = self._detector.top_up(eq, self._pts, params.fast_threshold)
+            times["detect"] = time.perf_counter() - t
+            ids = self._new_ids(new_pts.shape[0])
+            pts = new_pts
+            birth = np.full(ids.shape[0], self._frame, np.int64)
+            prev_pts = np.full_like(pts, np.nan)
+            n_features = n_detected = int(pts.shape[0])
+            n_tracked = 0
+            on_current = True
+        else:
+            t = time.perf_counter()
+            keep, new_pts = self._detector.top_up(self._prev_eq, self._pts, params.fast_threshold)
+            times["detect"] = time.perf_counter() - t
+            n_detected = int(new_pts.shape[0])
+            p0 = np.concatenate([self._pts[keep], new_pts]).astype(np.float32)
+            ids0 = np.concatenate([self._ids[keep], self._new_ids(n_detected)])
+            birth0 = np.concatenate([self._birth[keep],
+                                     np.full(n_detected, self._frame - 1, np.int64)])
+            n_features = int(p0.shape[0])
+
+            t = time.perf_counter()
+            win = params.patch_size
+            klt_levels = min(levels_for_window(w, h, win, cfg.pyr_levels), pyr.n_levels - 1)
+            p1, status, iters = track_klt(self._prev_pyr, pyr, p0, None, win, klt_levels,
+                                          cfg.klt_max_iter, cfg.klt_eps, cfg.klt_min_eig)
+            n_klt = int(iters.sum(dtype=np.int64))
+            times["klt"] = time.perf_counter() - t
+
+            t = time.perf_counter()
+            inlier = np.ones(n_features, bool)
+            if n_features >= cfg.ransac_min_points:
+                n0 = self._normalise(p0)
+                n1 = self._normalise(p1)
+                thr = params.ransac_px / max(self._fx, self._fy)
+                res = ransac_fundamental(n0, n1, thr, cfg.ransac_confidence,
+                                         cfg.ransac_max_iter, cfg.ransac_seed)
+                inlier = res.inliers
+                n_ransac = res.n_iter
+                N_ransac = n_features
+            times["ransac"] = time.perf_counter() - t
+
+            inside = ((p1[:, 0] >= 0) & (p1[:, 1] >= 0)
+                      & (p1[:, 0].astype(np.int64) < w) & (p1[:, 1].astype(np.int64) < h))
+            alive = status & inlier & inside
+            lost_klt = int((~status).sum())
+            lost_ransac = int((status & ~inlier).sum())
+            lost_border = int((status & inlier & ~inside).sum())
+            ids, pts, birth, prev_pts = ids0[alive], p1[alive], birth0[alive], p0[alive]
+            n_tracked = int(ids.shape[0])
+            on_current = False
+
+        self._spare_pyr, self._prev_pyr = self._prev_pyr, pyr
+        self._prev_eq = eq
+        self._pts, self._ids, self._birth = pts, ids, birth
+        times["total"] = time.perf_counter() - t_start
+        return UpdateResult(
+            ids=ids.copy(), pts=pts.copy(), ages=(self._frame - birth).astype(np.int32),
+            prev_pts=prev_pts.astype(np.float32), n_features=n_features, n_tracked=n_tracked,
+            n_detected=n_detected, n_klt=n_klt, n_ransac=n_ransac, N_ransac=N_ransac,
+            n_lost_klt=lost_klt, n_lost_ransac=lost_ransac, n_lost_border=lost_border,
+            klt_levels=klt_levels, detected_on_current=on_current, timings_s=times,
+            params=params, frame_index=self._frame)
+
+    def _normalise(self, pts: np.ndarray) -> np.ndarray:
+        """(N, 2) px -> normalised image coordinates, float32 (what OpenCV RANSAC uses)."""
+        out = np.empty(pts.shape, np.float64)
+        out[:, 0] = (pts[:, 0] - self._cx) / self._fx
+        out[:, 1] = (pts[:, 1] - self._cy) / self._fy
+        return out.astype(np.float32)
