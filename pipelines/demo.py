@@ -1,0 +1,69 @@
+"""`make demo`: the whole vo-adapt pipeline on fixture scenes, through the real command lines.
+
+Each step is one `vo-data` / `vo-rl` invocation, exactly what a user would type; every stage is
+resumable, so a rerun skips finished work. Outputs: data/demo/, runs/demo/, results/demo/.
+"""
+
+from __future__ import annotations
+
+import os
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from rich.console import Console
+from rich.rule import Rule
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+DEMO = Path("data/demo")
+RAW = DEMO / "raw"
+SIZE = 128
+FRAMES = 60
+SEED = 0
+
+
+def store(rate_hz: int) -> Path:
+    return DEMO / f"store_{rate_hz}hz.zarr"
+
+
+def steps() -> list[tuple[str, list[str]]]:
+    """The demo as (title, argv) pairs, in order."""
+    s10 = str(store(10))
+    return [
+        ("Fixture scenes in the TartanAirV2 layout (training environment)",
+         ["vo-data", "synth", str(RAW), "--env", "DemoTrain", "--trajectories", "2",
+          "--frames", str(FRAMES), "--size", str(SIZE), "--rate-hz", "10", "--seed", str(SEED)]),
+        ("Fixture scenes (unseen test environment)",
+         ["vo-data", "synth", str(RAW), "--env", "DemoTest", "--trajectories", "1",
+          "--frames", str(FRAMES), "--size", str(SIZE), "--rate-hz", "10", "--seed", str(SEED + 1)]),
+        ("Ingest raw trajectories into a chunked Zarr store (10 Hz)",
+         ["vo-data", "convert", str(RAW), s10, "--workers", "2"]),
+        ("Store summary", ["vo-data", "info", s10]),
+    ]
+
+
+def main() -> int:
+    console = Console()
+    os.chdir(ROOT)
+    DEMO.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, PATH=f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}")
+    t_start = time.perf_counter()
+    all_steps = steps()
+    for i, (title, argv) in enumerate(all_steps, 1):
+        console.print(Rule(f"[bold]{i}/{len(all_steps)}  {title}"))
+        console.print(f"[dim]$ {shlex.join(argv)}[/dim]")
+        t0 = time.perf_counter()
+        rc = subprocess.call(argv, env=env)
+        if rc != 0:
+            console.print(f"[bold red]demo step failed (exit {rc}): {shlex.join(argv)}")
+            return rc
+        console.print(f"[green]done in {time.perf_counter() - t0:.1f} s")
+    console.print(Rule(f"[bold green]demo finished in {time.perf_counter() - t_start:.0f} s"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
