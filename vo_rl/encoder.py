@@ -88,7 +88,12 @@ def gray_to_tensor(gray_u8: np.ndarray) -> torch.Tensor:
 
 
 def embed_gray(encoder: ImageEncoder, gray_u8: np.ndarray) -> np.ndarray:
-    """Embed grey frames deterministically (eval mode, no grad, float32).
+    """Embed grey frames deterministically (eval mode, no grad, float32, one frame at a time).
+
+    Frames go through the network one by one even when several are given: CPU convolutions may
+    round differently for different batch sizes (we measured 1e-8 differences), and the env embeds
+    single frames live, so the cache (``vo-rl embed``) must take the same path to hold identical
+    numbers.
 
     Args:
         encoder: the (frozen) encoder; it is switched to eval mode.
@@ -98,9 +103,10 @@ def embed_gray(encoder: ImageEncoder, gray_u8: np.ndarray) -> np.ndarray:
         (B, 128) float32 embeddings (B = 1 for a single frame).
     """
     encoder.eval()
+    x = gray_to_tensor(gray_u8)
     with torch.no_grad():
-        out = encoder(gray_to_tensor(gray_u8))
-    return out.numpy().astype(np.float32, copy=False)
+        out = [encoder(x[i:i + 1]) for i in range(x.shape[0])]
+    return torch.cat(out, 0).numpy().astype(np.float32, copy=False)
 
 
 def encoder_id(encoder: nn.Module) -> str:
