@@ -256,13 +256,44 @@ def validate_trajectory(url: str, key: str, g: zarr.Group) -> list[str]:
     return faults
 
 
+def _stale_consolidated(url: str, root: zarr.Group) -> list[str]:
+    """A fault when the consolidated metadata cache disagrees with the nodes' own metadata."""
+    cached = store.open_store(url, "r").metadata.consolidated_metadata
+    if cached is None:
+        return []
+    flat = cached.flattened_metadata
+
+    def plain(meta: Any) -> dict:
+        d = meta.to_dict()
+        d.pop("consolidated_metadata", None)  # the cache marks nested groups; the nodes do not
+        return d
+
+    stale = []
+    for path, meta in flat.items():
+        try:
+            actual = plain(root[path].metadata)
+        except KeyError:
+            actual = None
+        if actual != plain(meta):
+            stale.append(path)
+    missing = [k for k in store.list_trajectories(root, complete_only=False) if k not in flat]
+    if not stale and not missing:
+        return []
+    return [f"{url}: consolidated metadata is stale for {len(stale) + len(missing)} node(s) "
+            f"(first {(stale + missing)[0]!r}), e.g. after a write that bypassed vo_data.store; "
+            "expected it to match: rerun the last stage (it re-consolidates)"]
+
+
 def validate_store(url: str) -> list[str]:
-    """Every fault of the store, one line each (empty list: the store keeps the contract)."""
-    root = store.open_store(url, "r")
+    """Every fault of the store, one line each (empty list: the store keeps the contract).
+
+    Reads every node's own metadata (never the consolidated cache), and reports a stale cache.
+    """
+    root = store.open_store(url, "r", consolidated=False)
     keys = store.list_trajectories(root, complete_only=False)
     if not keys:
         return [f"{url}: no trajectories; expected at least one <env>/<difficulty>/<traj> group"]
-    faults = []
+    faults = _stale_consolidated(url, root)
     for key in keys:
         faults += validate_trajectory(url, key, root[key])
     return faults

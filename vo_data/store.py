@@ -141,30 +141,41 @@ def _check_schema(root: zarr.Group, url: str) -> None:
                         f"({PRODUCER}); convert the raw data again with this version")
 
 
-def _read_root(url: str) -> zarr.Group:
+def _local_path(url: str) -> Path | None:
+    """The filesystem path of a local store (plain path or file:// URL), else None."""
+    if url.startswith("file://"):
+        return Path(url[len("file://"):])
+    return None if "://" in url else Path(url)
+
+
+def _read_root(url: str, consolidated: bool | None = None) -> zarr.Group:
     try:
-        return _open_group(url, "r", None)
-    except FileNotFoundError:
-        raise UserError(f"{url}: store not found; expected a vo-adapt zarr store") from None
-    except (zarr.errors.NodeNotFoundError, zarr.errors.ContainsArrayError):
+        return _open_group(url, "r", consolidated)
+    except (FileNotFoundError, zarr.errors.NodeNotFoundError, zarr.errors.ContainsArrayError):
+        # zarr's "no group here" errors subclass FileNotFoundError: tell the two cases apart
+        local = _local_path(url)
+        if local is not None and not local.exists():
+            raise UserError(f"{url}: store not found; expected a vo-adapt zarr store") from None
         raise UserError(f"{url}: not a zarr group; expected a vo-adapt store written by "
                         "`vo-data convert`") from None
 
 
-def open_store(url: str | Path, mode: str = "r") -> zarr.Group:
+def open_store(url: str | Path, mode: str = "r", consolidated: bool | None = None) -> zarr.Group:
     """Open an existing store and check its schema.
 
     Args:
         url: local path or zarr/fsspec URL.
         mode: ``"r"`` to read (uses consolidated metadata when present) or ``"r+"`` to write
             (drops consolidated metadata first so it can never go stale).
+        consolidated: for ``"r"``: None uses consolidated metadata when present, False reads
+            every node's own metadata (what validation wants), True requires it.
     Raises:
         UserError: no store there, not a vo-adapt store, or another schema_version.
     """
     url = str(url)
     if mode not in ("r", "r+"):
         raise ValueError(f"mode must be 'r' or 'r+', got {mode!r}")
-    root = _read_root(url)
+    root = _read_root(url, consolidated if mode == "r" else None)
     _check_schema(root, url)
     if mode == "r":
         return root
@@ -185,21 +196,22 @@ def create_store(url: str | Path) -> zarr.Group:
     url = str(url)
     try:
         existing = _open_group(url, "r", None)
-    except FileNotFoundError:
+    except (FileNotFoundError, zarr.errors.NodeNotFoundError, zarr.errors.ContainsArrayError):
         existing = None
-    except (zarr.errors.NodeNotFoundError, zarr.errors.ContainsArrayError):
-        existing = None
-        local = Path(url[len("file://"):] if url.startswith("file://") else url)
-        if "://" not in url or url.startswith("file://"):
-            if local.is_file():
-                raise UserError(f"{url}: is a file; expected a folder for a new zarr store") from None
-            if local.is_dir() and any(local.iterdir()):
-                raise UserError(f"{url}: folder exists, is not empty and is not a zarr store; expected "
-                                "a new path or an existing vo-adapt store") from None
+        local = _local_path(url)
+        if local is not None and local.is_file():
+            raise UserError(f"{url}: is a file; expected a folder for a new zarr store") from None
+        if local is not None and local.is_dir() and any(local.iterdir()):
+            raise UserError(f"{url}: folder exists, is not empty and is not a zarr store; expected "
+                            "a new path or an existing vo-adapt store") from None
     if existing is not None:
         _check_schema(existing, url)
         return open_store(url, "r+")
-    root = _open_group(url, "w", None)
+    try:
+        root = _open_group(url, "w-", None)  # never "w": it would delete whatever is there
+    except FileExistsError:
+        raise UserError(f"{url}: holds data but no zarr group; expected a new location or an existing "
+                        "vo-adapt store") from None
     root.update_attributes({"format": STORE_FORMAT, "schema_version": SCHEMA_VERSION, "producer": PRODUCER})
     return root
 
@@ -370,14 +382,15 @@ def is_array_complete(group: zarr.Group, name: str) -> bool:
     return is_complete(group)
 
 
-def write_frames(group: zarr.Group, name: str, start: int, data: np.ndarray) -> None:
-    """Write ``data`` into frames ``start .. start+len(data)`` of array ``name``, whole chunks only.
+def write_frames(arr: zarr.Array, start: int, data: np.ndarray) -> None:
+    """Write ``data`` into frames ``start .. start+len(data)`` of ``arr``, whole chunks only.
 
-    ``start`` must sit on a chunk boundary and the block must end on one or at the array's end, so
-    every chunk is written whole, by one writer, with the same bytes on a rerun. The dtype must
-    match exactly (no silent casts).
+    ``arr`` is an array of a trajectory group (``group["rgb"]``; fetch it once, each lookup reads
+    metadata). ``start`` must sit on a chunk boundary and the block must end on one or at the
+    array's end, so every chunk is written whole, by one writer, with the same bytes on a rerun.
+    The dtype must match exactly (no silent casts).
     """
-    arr = group[name]
+    name = arr.path
     data = np.asarray(data)
     if data.dtype != arr.dtype:
         raise TypeError(f"{name}: got {data.dtype}, array is {arr.dtype}")

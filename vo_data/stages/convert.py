@@ -179,8 +179,9 @@ def _write_trajectory(root, traj: RawTrajectory, cfg: ConvertConfig,
         "source": str(Path(traj.path).resolve()),
     }
     group = store.begin_trajectory(root, traj.key, attrs, store.base_arrays(t, h, w), cfg.chunk_frames)
-    store.write_frames(group, "T_world_cam", 0, ned_body_to_opencv(T_world_body))
-    store.write_frames(group, "stamp_s", 0, np.arange(t, dtype=np.float64) / float(cfg.rate_hz))
+    out = {name: group[name] for name in store.base_arrays(0, 1, 1)}
+    store.write_frames(out["T_world_cam"], 0, ned_body_to_opencv(T_world_body))
+    store.write_frames(out["stamp_s"], 0, np.arange(t, dtype=np.float64) / float(cfg.rate_hz))
 
     c = cfg.chunk_frames
     for start, stop in store.iter_chunk_ranges(t, c):
@@ -196,10 +197,10 @@ def _write_trajectory(root, traj: RawTrajectory, cfg: ConvertConfig,
             mask = np.empty((fstop - start, h, w), np.uint8)
             for j, i in enumerate(range(start, fstop)):
                 flow[j], mask[j] = read_flow(flow_paths[i], hw)
-            store.write_frames(group, "flow_px", start, flow)
-            store.write_frames(group, "flow_mask", start, mask)
-        store.write_frames(group, "rgb", start, rgb)
-        store.write_frames(group, "depth_m", start, depth)
+            store.write_frames(out["flow_px"], start, flow)
+            store.write_frames(out["flow_mask"], start, mask)
+        store.write_frames(out["rgb"], start, rgb)
+        store.write_frames(out["depth_m"], start, depth)
         if progress is not None:
             progress(stop - start)
     store.append_stage(group, STAGE, stage_config(cfg), __version__)
