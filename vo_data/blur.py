@@ -80,7 +80,8 @@ def max_motion_px(motion_px: np.ndarray) -> float:
 
 
 def motion_blur_linear(linear: np.ndarray, motion_px: np.ndarray,
-                       border: int = cv2.BORDER_REPLICATE, band_rows: int | None = None) -> np.ndarray:
+                       border: int = cv2.BORDER_REPLICATE, band_rows: int | None = None,
+                       interpolation: int = cv2.INTER_LINEAR) -> np.ndarray:
     """Average a linear-intensity image along each pixel's motion segment.
 
     The mean of ``L`` over the segment ``x + s * motion(x)``, s in [-1/2, 1/2], by the trapezoidal
@@ -98,6 +99,10 @@ def motion_blur_linear(linear: np.ndarray, motion_px: np.ndarray,
             centred on the frame.
         border: OpenCV border mode for samples that fall outside the image.
         band_rows: rows per band; None picks about 1 MiB of working set per OpenCV thread.
+        interpolation: ``cv2.INTER_LINEAR`` (bilinear, the default) or ``cv2.INTER_CUBIC``
+            (about 3x slower; bilinear look-ups at fractional positions also low-pass the image,
+            which cubic does less: on the fixture scenes it matches a sub-frame reference
+            about 2.5 dB better).
 
     Returns:
         Same shape, float32. A copy of ``linear`` where no pixel moves.
@@ -124,12 +129,12 @@ def motion_blur_linear(linear: np.ndarray, motion_px: np.ndarray,
         # place (float32 drift after 200 steps is ~1e-2 px, below OpenCV's 1/32 px positions).
         step = motion[r0:r1] * np.float32(inv)
         sample_map = cv2.scaleAdd(motion[r0:r1], -0.5, grid[r0:r1])
-        first = cv2.remap(linear, sample_map, None, cv2.INTER_LINEAR, borderMode=border)
+        first = cv2.remap(linear, sample_map, None, interpolation, borderMode=border)
         sample = np.empty_like(first)
         for k in range(1, n):
             cv2.add(sample_map, step, dst=sample_map)
             dst = acc if k == 1 and n > 2 else sample
-            cv2.remap(linear, sample_map, None, cv2.INTER_LINEAR, dst=dst, borderMode=border)
+            cv2.remap(linear, sample_map, None, interpolation, dst=dst, borderMode=border)
             if 1 < k < n - 1:
                 cv2.add(acc, sample, dst=acc)
         # Trapezoidal rule: interior taps weigh 1/(n-1), the two end taps half of that.
@@ -141,7 +146,8 @@ def motion_blur_linear(linear: np.ndarray, motion_px: np.ndarray,
     return out
 
 
-def motion_blur(image_u8: np.ndarray, motion_px: np.ndarray, gamma: float = 2.2) -> np.ndarray:
+def motion_blur(image_u8: np.ndarray, motion_px: np.ndarray, gamma: float = 2.2,
+                interpolation: int = cv2.INTER_LINEAR) -> np.ndarray:
     """Motion-blur an 8-bit gamma-encoded image along per-pixel motion, integrating LINEAR intensity.
 
     The image is decoded to linear intensity (``(I/255)**gamma``), averaged along each pixel's own
@@ -153,6 +159,7 @@ def motion_blur(image_u8: np.ndarray, motion_px: np.ndarray, gamma: float = 2.2)
         motion_px: (H,W,2) float32 displacement in pixels over the exposure, centred on the frame
             (see :func:`exposure_motion`).
         gamma: display gamma of the encoding (> 0).
+        interpolation: OpenCV interpolation of the taps (see :func:`motion_blur_linear`).
 
     Returns:
         Same shape, uint8. Exactly ``image_u8`` where the motion is zero everywhere; pixels with
@@ -164,7 +171,8 @@ def motion_blur(image_u8: np.ndarray, motion_px: np.ndarray, gamma: float = 2.2)
     _check_motion(image_u8.shape, motion_px)
     if not np.any(motion_px):
         return image_u8.copy()
-    blurred = motion_blur_linear(to_linear(image_u8, gamma), motion_px, cv2.BORDER_REPLICATE)
+    blurred = motion_blur_linear(to_linear(image_u8, gamma), motion_px, cv2.BORDER_REPLICATE,
+                                 interpolation=interpolation)
     return from_linear(blurred, gamma).reshape(image_u8.shape)
 
 

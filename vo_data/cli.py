@@ -109,6 +109,45 @@ def validate(
 
 
 @app.command()
+def augment(
+    store: str = typer.Argument(..., help="A vo-adapt Zarr store (path or URL), 10 Hz or upsampled; "
+                                "streams are added to every complete trajectory in place."),
+    regime: str = typer.Option("all", "--regime", help="Stream to build: nominal, blur, blur_noise "
+                               "or all."),
+    exposure_ms: float = typer.Option(12.5, "--exposure-ms", help="Exposure time in ms, centred on "
+                                      "each frame (12.5 = a 180-degree shutter at 40 Hz; 0 = no blur)."),
+    noise_sigma: float = typer.Option(0.0125, "--noise-sigma", help="Std of the Gaussian noise on "
+                                      "linear intensity in [0, 1] (blur_noise)."),
+    gamma: float = typer.Option(2.2, "--gamma", help="Encoding gamma of the 8-bit images (blur and noise "
+                                "are computed in linear intensity)."),
+    seed: int = typer.Option(0, "--seed", help="Noise seed; a frame's noise depends only on (seed, "
+                             "trajectory, frame index)."),
+    force: bool = typer.Option(False, "--force", help="Rebuild streams already complete with other "
+                               "parameters (default: refuse)."),
+    workers: int = typer.Option(1, "--workers", help="Local dask worker processes "
+                                "(1: run in this process, no dask)."),
+    scheduler: str = typer.Option(None, "--scheduler", help="Address of a running dask scheduler "
+                                  "(tcp://host:8786) to use instead of a local cluster."),
+) -> None:
+    """Add the regime streams images/{nominal,blur,blur_noise} to every complete trajectory.
+
+    Resumable: streams complete with the same parameters are skipped, unfinished ones are rebuilt
+    with the same bytes.
+    """
+    from vo_data.stages.augment import AugmentConfig, augment as run_augment, parse_regimes
+
+    cfg = AugmentConfig(regimes=parse_regimes(regime), exposure_ms=exposure_ms,
+                        noise_sigma=noise_sigma, gamma=gamma, seed=seed)
+    report = run_augment(store, cfg, force=force, workers=workers, scheduler=scheduler)
+    for f in report.failures:
+        print(f"vo-data: error: {f.error}", file=sys.stderr)
+    print(f"{store}: {report.count('augmented')} augmented, {report.count('skipped')} already complete, "
+          f"{report.count('failed')} failed")
+    if report.failures:
+        raise typer.Exit(UserError.exit_code)
+
+
+@app.command()
 def synth(
     out_root: str = typer.Argument(..., help="Output raw root; trajectories land in "
                                    "OUT_ROOT/<env>/Data_easy/P000, P001, ..."),

@@ -1,0 +1,319 @@
+"""Augment: add the three frame-aligned grayscale regime streams to every complete trajectory.
+
+Per trajectory (one task, run in parallel over trajectories by :mod:`vo_data.parallel`), for each
+requested regime (:class:`vo_data.regimes.Regime`), an array ``images/<regime>`` (T,H,W) uint8 with
+the same T as ``rgb``:
+
+- ``nominal``: OpenCV's RGB -> gray (``cv2.COLOR_RGB2GRAY``) of ``rgb``;
+- ``blur``: the RGB frame motion-blurred along its own flow (:func:`vo_data.blur.exposure_motion`
+  from the flows on both sides of the frame, then :func:`vo_data.blur.motion_blur`, integrated in
+  linear intensity per colour channel, as the sensor would), then converted to gray;
+- ``blur_noise``: gamma-domain Gaussian noise (:func:`vo_data.noise.gamma_noise`) on the ``blur``
+  gray frame, drawn from :func:`vo_data.noise.frame_rng` (seed, trajectory key, frame index).
+
+Blurring the RGB before the gray conversion keeps the streams consistent: with no motion ``blur``
+equals ``nominal`` byte for byte.
+
+Streaming: ``chunk_frames`` (the ``rgb`` chunk) frames at a time, plus one flow on each side, so
+memory is bounded whatever T is; every block is written as whole chunks.
+
+Resumable and idempotent, like convert: an array starts with ``complete = false`` and is marked
+complete after its last chunk; the trajectory's ``stages`` attr then records the run. A rerun
+skips streams that are complete with the same parameters (their attrs), rebuilds incomplete ones
+from scratch (same bytes: nothing depends on worker count or order), and refuses a complete stream
+made with other parameters unless ``force`` (rebuilding it would silently invalidate whatever was
+computed from it, e.g. embeddings).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from vo_data import __version__, store
+from vo_data.config import check_range, config_to_dict
+from vo_data.errors import UserError
+from vo_data.regimes import Regime
+
+STAGE = "augment"
+#: Bump when anything changes the bytes a stream gets for the same parameters.
+AUGMENT_VERSION = 1
+GRAY_CONVERSION = "cv2.COLOR_RGB2GRAY"
+
+
+def parse_regimes(value: str) -> tuple[Regime, ...]:
+    """``all`` or one regime name (``nominal``, ``blur``, ``blur_noise``) -> the regimes to build."""
+    if value == "all":
+        return tuple(Regime)
+    try:
+        return (Regime(value),)
+    except ValueError:
+        raise UserError(f"--regime {value!r} is not a regime; expected one of "
+                        f"{['all'] + [r.value for r in Regime]}") from None
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    """What determines the regime streams' bytes (recorded in each array's attrs).
+
+    Attributes:
+        regimes: the streams to build.
+        exposure_ms: simulated exposure, milliseconds, centred on each frame's stamp (>= 0;
+            0 gives no blur). 12.5 ms is a 180-degree shutter at 40 Hz.
+        noise_sigma: std of the additive noise on linear intensity in [0, 1] (>= 0).
+        gamma: encoding gamma of the 8-bit images (> 0), for blur and noise.
+        seed: noise seed (>= 0); a frame's noise depends on (seed, trajectory key, frame index).
+    """
+
+    regimes: tuple[Regime, ...] = tuple(Regime)
+    exposure_ms: float = 12.5
+    noise_sigma: float = 0.0125
+    gamma: float = 2.2
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.regimes:
+            raise UserError("regimes: empty; expected at least one of "
+                            f"{[r.value for r in Regime]}")
+        for r in self.regimes:
+            if not isinstance(r, Regime):
+                raise UserError(f"regimes: {r!r} is not a regime; expected one of {[m.value for m in Regime]}")
+        check_range("exposure_ms", self.exposure_ms, 0.0, None)
+        check_range("noise_sigma", self.noise_sigma, 0.0, None)
+        check_range("gamma", self.gamma, 0.0, None, lo_open=True)
+        check_range("seed", self.seed, 0, 2**63 - 1)
+
+    @property
+    def exposure_s(self) -> float:
+        """Exposure time in seconds."""
+        return self.exposure_ms / 1e3
+
+
+def stream_params(regime: Regime, config: AugmentConfig) -> dict:
+    """The attrs that determine ``images/<regime>``'s bytes (compared to skip or refuse a rebuild)."""
+    params: dict = {"regime": regime.value, "gray": GRAY_CONVERSION, "augment_version": AUGMENT_VERSION}
+    if regime.needs_blur:
+        params.update(exposure_s=config.exposure_s, gamma=config.gamma, blur_space="linear rgb")
+    if regime.needs_noise:
+        params.update(noise_sigma=config.noise_sigma, seed=config.seed, noise_space="linear gray")
+    return params
+
+
+@dataclass(frozen=True)
+class AugmentTask:
+    """One trajectory to augment (picklable: travels to dask workers)."""
+
+    key: str
+    store_url: str
+    config: AugmentConfig
+    force: bool = False
+    single_thread: bool = False  # one OpenCV thread (a dask worker; parallelism is over tasks)
+
+
+@dataclass(frozen=True)
+class AugmentOutcome:
+    """What happened to one trajectory: ``status`` is augmented, skipped or failed."""
+
+    key: str
+    status: str
+    frames: int = 0
+    built: tuple[str, ...] = ()
+    error: str = ""
+
+
+@dataclass
+class AugmentReport:
+    """The outcome of a whole run, in trajectory order."""
+
+    outcomes: list[AugmentOutcome] = field(default_factory=list)
+
+    @property
+    def failures(self) -> list[AugmentOutcome]:
+        return [o for o in self.outcomes if o.status == "failed"]
+
+    def count(self, status: str) -> int:
+        return sum(o.status == status for o in self.outcomes)
+
+
+def augment_frames(rgb: np.ndarray, flows: np.ndarray, masks: np.ndarray, first_flow: int,
+                   frames: range, total_frames: int, rate_hz: float, key: str,
+                   config: AugmentConfig) -> dict[Regime, np.ndarray]:
+    """The regime frames of a block (pure: arrays in, arrays out).
+
+    Args:
+        rgb: (len(frames),H,W,3) uint8 frames ``frames``.
+        flows: (F,H,W,2) float32 flows ``first_flow .. first_flow+F-1`` (flow j is j -> j+1);
+            must include ``i-1`` and ``i`` for every frame i of the block where they exist.
+        masks: (F,H,W) uint8 masks of those flows.
+        first_flow: index of ``flows[0]``.
+        frames: the frame indices of ``rgb``.
+        total_frames: T of the trajectory (the last frame has no forward flow).
+        rate_hz: the trajectory's frame rate (the flows span 1/rate_hz s).
+        key: trajectory key (noise seeding).
+        config: the stage config.
+
+    Returns:
+        regime -> (len(frames),H,W) uint8, for ``config.regimes``.
+    """
+    import cv2
+
+    from vo_data.blur import exposure_motion, motion_blur
+    from vo_data.noise import frame_rng, gamma_noise
+
+    n, h, w = rgb.shape[:3]
+    out = {r: np.empty((n, h, w), np.uint8) for r in config.regimes}
+    need_blur = any(r.needs_blur for r in config.regimes)
+
+    def flow_at(j: int):
+        if j < 0 or j > total_frames - 2:
+            return None, None
+        return flows[j - first_flow], masks[j - first_flow]
+
+    for b, i in enumerate(frames):
+        if Regime.NOMINAL in out:
+            cv2.cvtColor(rgb[b], cv2.COLOR_RGB2GRAY, dst=out[Regime.NOMINAL][b])
+        if not need_blur:
+            continue
+        (f_prev, m_prev), (f_next, m_next) = flow_at(i - 1), flow_at(i)
+        if f_prev is None and f_next is None:  # a single-frame trajectory: nothing moves
+            motion = np.zeros((h, w, 2), np.float32)
+        else:
+            motion = exposure_motion(f_prev, f_next, m_prev, m_next, config.exposure_s, rate_hz)
+        blurred = cv2.cvtColor(motion_blur(rgb[b], motion, config.gamma), cv2.COLOR_RGB2GRAY)
+        if Regime.BLUR in out:
+            out[Regime.BLUR][b] = blurred
+        if Regime.BLUR_NOISE in out:
+            out[Regime.BLUR_NOISE][b] = gamma_noise(blurred, config.noise_sigma, config.gamma,
+                                                    frame_rng(config.seed, key, i))
+    return out
+
+
+def _plan(group, task: AugmentTask) -> list[Regime]:
+    """The regimes of this task that need (re)building; UserError on a parameter clash."""
+    todo = []
+    for regime in task.config.regimes:
+        params = stream_params(regime, task.config)
+        if store.is_array_complete(group, regime.array_path):
+            have = {k: v for k, v in group[regime.array_path].attrs.asdict().items() if k != "complete"}
+            if have == params:
+                continue
+            if not task.force:
+                raise UserError(f"{task.store_url}/{task.key}/{regime.array_path}: already built with "
+                                f"{have}; expected {params}; pass --force to rebuild it")
+        todo.append(regime)
+    return todo
+
+
+def augment_trajectory(task: AugmentTask, progress: Callable[[int], None] | None = None) -> AugmentOutcome:
+    """Build the missing regime streams of one trajectory (a task for :func:`run_tasks`).
+
+    Returns a failed outcome (with the one-line message) for a UserError instead of raising, so
+    the other trajectories of the run carry on.
+    """
+    if task.single_thread:
+        import cv2
+
+        cv2.setNumThreads(1)
+    try:
+        root = store.open_store(task.store_url, "r+")
+        group = store.trajectory_group(root, task.key)
+        if not store.is_complete(group):
+            raise UserError(f"{task.store_url}/{task.key}: trajectory is incomplete; expected a "
+                            "complete one (rerun the stage that writes it)")
+        t = int(group["rgb"].shape[0])
+        todo = _plan(group, task)
+        if not todo:
+            return AugmentOutcome(task.key, "skipped", t)
+        _build(group, task, todo, progress)
+        return AugmentOutcome(task.key, "augmented", t, tuple(r.value for r in todo))
+    except UserError as e:
+        return AugmentOutcome(task.key, "failed", 0, error=str(e))
+
+
+def _build(group, task: AugmentTask, todo: list[Regime], progress: Callable[[int], None] | None) -> None:
+    cfg = task.config
+    rgb_arr, flow_arr, mask_arr = group["rgb"], group["flow_px"], group["flow_mask"]
+    t, h, w = rgb_arr.shape[:3]
+    if flow_arr.shape[0] != max(t - 1, 0) or mask_arr.shape[0] != flow_arr.shape[0]:
+        raise UserError(f"{task.store_url}/{task.key}: flow_px has {flow_arr.shape[0]} frames for "
+                        f"{t} rgb frames; expected T-1 = {t - 1}")
+    rate_hz = float(group.attrs["rate_hz"])
+    chunk = int(rgb_arr.chunks[0])
+    block_cfg = AugmentConfig(regimes=tuple(todo), exposure_ms=cfg.exposure_ms,
+                              noise_sigma=cfg.noise_sigma, gamma=cfg.gamma, seed=cfg.seed)
+    arrays = {r: store.add_array(group, r.array_path, (t, h, w), np.uint8, stream_params(r, cfg),
+                                 chunk_frames=chunk) for r in todo}
+    need_flow = any(r.needs_blur for r in todo)
+    for start, stop in store.iter_chunk_ranges(t, chunk):
+        rgb = np.asarray(rgb_arr[start:stop])
+        f0, f1 = max(start - 1, 0), min(stop, t - 1)  # flows i-1 and i for every frame of the block
+        if need_flow and f1 > f0:
+            flows, masks = np.asarray(flow_arr[f0:f1]), np.asarray(mask_arr[f0:f1])
+        else:
+            flows, masks = np.zeros((0, h, w, 2), np.float32), np.zeros((0, h, w), np.uint8)
+        block = augment_frames(rgb, flows, masks, f0, range(start, stop), t, rate_hz, task.key, block_cfg)
+        for r in todo:
+            store.write_frames(arrays[r], start, block[r])
+        if progress is not None:
+            progress(stop - start)
+    for r in todo:
+        store.mark_array_complete(arrays[r])
+    record = {**config_to_dict(block_cfg), "augment_version": AUGMENT_VERSION, "force": task.force}
+    store.append_stage(group, STAGE, record, __version__)
+
+
+def _progress_bar():
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    console = Console(stderr=True)
+    return Progress(TextColumn("augment"), BarColumn(), MofNCompleteColumn(), TextColumn("frames"),
+                    TimeRemainingColumn(), console=console, disable=not console.is_terminal, transient=True)
+
+
+def _check_url(store_url: str, workers: int, scheduler: str | None) -> str:
+    if store_url.startswith("memory://") and (workers > 1 or scheduler):
+        raise UserError(f"{store_url}: a memory:// store lives in one process; expected --workers 1 "
+                        "without --scheduler, or a path/URL every worker can reach")
+    if "://" not in store_url:
+        return str(Path(store_url).resolve())  # workers may run elsewhere: no relative paths
+    return store_url
+
+
+def augment(store_url: str | Path, config: AugmentConfig = AugmentConfig(), *, force: bool = False,
+            workers: int = 1, scheduler: str | None = None, show_progress: bool = True) -> AugmentReport:
+    """Add the regime streams of ``config`` to every complete trajectory of the store.
+
+    Returns the per-trajectory outcomes; the caller decides how to report failures (the CLI
+    prints one line each and exits 2).
+
+    Raises:
+        UserError: ``store_url`` is not a store, or it has no complete trajectory.
+    """
+    from vo_data.parallel import run_tasks
+
+    url = _check_url(str(store_url), workers, scheduler)
+    root = store.open_store(url, "r+")  # also drops stale consolidated metadata before any worker writes
+    keys = store.list_trajectories(root)
+    if not keys:
+        raise UserError(f"{store_url}: no complete trajectory; expected a store written by "
+                        "`vo-data convert` or `vo-data upsample`")
+    totals = [int(root[k]["rgb"].shape[0]) for k in keys]
+    serial = scheduler is None and (workers == 1 or len(keys) <= 1)
+    tasks = [AugmentTask(k, url, config, force, single_thread=not serial) for k in keys]
+    report = AugmentReport()
+    with _progress_bar() as bar:
+        bar_id = bar.add_task("augment", total=sum(totals) or None, visible=show_progress)
+
+        def on_done(i: int, outcome: AugmentOutcome) -> None:
+            if not serial or outcome.status != "augmented":
+                bar.advance(bar_id, totals[i])
+
+        outcomes = run_tasks(augment_trajectory, tasks, workers=workers, scheduler=scheduler,
+                             on_done=on_done, progress=lambda n: bar.advance(bar_id, n))
+    report.outcomes = list(outcomes)
+    store.consolidate(url)
+    return report
