@@ -23,6 +23,14 @@ from numba import njit
 from vo_data.synth.textures import load_texture, sample
 
 N_ROOM_FACES = 6
+# Mip selection: the pixel footprint on the surface is distance/focal stretched by
+# cos(incidence)**-OBLIQUE_EXP (0.5: the geometric mean of the footprint's two axes), and the level is
+# log2(footprint) + MIP_BIAS: pyramid level k carries a Gaussian of sigma ~ 0.58 * 2**k texels, so a
+# bias of -1 matches the sigma ~ F / sqrt(12) of a box filter over a footprint of F texels. Chosen by
+# measurement against 8x-supersampled renders and by the temporal flicker of a slowly moving camera
+# (about 10% of point-sampling's).
+OBLIQUE_EXP = 0.5
+MIP_BIAS = -1.0
 EDGE_SUPERSAMPLES = ((-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25))
 
 
@@ -240,9 +248,8 @@ def _render_rays(scene: Scene, T_world_cam: np.ndarray, rays_cam: np.ndarray, fo
     hits = cast_rays(scene, o, dirs)
     ray_len = np.linalg.norm(dirs, axis=1)
     cos_inc = np.abs(np.einsum("ij,ij->i", hits.normal, dirs)) / ray_len
-    # footprint of one pixel on the surface: distance / focal, stretched by obliquity (the major
-    # axis, as GPU mip selection does), so oblique surfaces blur rather than alias
-    footprint = hits.t * ray_len / focal_px / np.maximum(cos_inc, 0.05)
+    # footprint of one pixel on the surface: distance / focal, stretched by obliquity
+    footprint = hits.t * ray_len / focal_px / np.maximum(cos_inc, 0.05) ** OBLIQUE_EXP * 2.0**MIP_BIAS
     return shade(scene, hits, footprint), hits
 
 

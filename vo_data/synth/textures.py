@@ -40,12 +40,12 @@ PLAIN = ("plain_moon", "plain_cell")
 TEXTURE_NAMES = tuple(PHOTOS) + PLAIN
 PLAIN_CONTRAST = 0.03
 MAX_SIDE = 512
-MIP_LEVELS = 6
 
 
 @dataclass(frozen=True)
 class Texture:
-    """A texture's mip pyramid: ``levels[k]`` is (h_k, w_k, 3) float32 RGB in [0, 1], level 0 full size."""
+    """A texture's mip pyramid: ``levels[k]`` is (h_k, w_k, 3) float32 RGB in [0, 1], level 0 full
+    size, each level ``cv2.pyrDown`` of the one above (about half the size, down to 1-2 texels)."""
 
     name: str
     levels: tuple[np.ndarray, ...]
@@ -83,11 +83,8 @@ def load_texture(name: str) -> Texture:
     scale = MAX_SIDE / max(img.shape[:2])
     if scale < 1:
         img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-    # crop to multiples of 2**(MIP_LEVELS-1) so every level is exactly half the one above
-    m = 2 ** (MIP_LEVELS - 1)
-    h, w = (img.shape[0] // m) * m, (img.shape[1] // m) * m
-    levels = [np.ascontiguousarray(img[:h, :w], dtype=np.float32)]
-    for _ in range(MIP_LEVELS - 1):
+    levels = [np.ascontiguousarray(img, dtype=np.float32)]
+    while max(levels[-1].shape[:2]) > 2:
         levels.append(cv2.pyrDown(levels[-1]))
     for lv in levels:
         lv.setflags(write=False)
@@ -134,12 +131,17 @@ def sample(tex: Texture, s: np.ndarray, t: np.ndarray, footprint: np.ndarray) ->
     lo = np.floor(level).astype(np.int64)
     frac = (level - lo).astype(np.float32)
     out = np.empty((s.shape[0], 3), dtype=np.float32)
+    h0 = tex.levels[0].shape[0]
+
+    def at_level(k: int, sel: np.ndarray) -> np.ndarray:
+        hk, wk = tex.levels[k].shape[:2]  # pyrDown rounds odd sizes up: scale by the true ratio
+        return _bilinear(tex.levels[k], s[sel] * wk, t[sel] * w0 * hk / h0)
+
     for k in np.unique(lo):
         sel = np.nonzero(lo == k)[0]
-        ss, tt = s[sel] * w0, t[sel] * w0
-        a = _bilinear(tex.levels[k], ss / 2.0**k, tt / 2.0**k)
+        a = at_level(k, sel)
         if k + 1 < len(tex.levels):
-            b = _bilinear(tex.levels[k + 1], ss / 2.0 ** (k + 1), tt / 2.0 ** (k + 1))
+            b = at_level(k + 1, sel)
             f = frac[sel, None]
             a = a * (1 - f) + b * f
         out[sel] = a
