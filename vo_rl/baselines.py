@@ -197,8 +197,11 @@ def _preset_from_mapping(data: Any, source: str) -> dict[str, Any]:
     """fast/patch/ransac from a preset YAML mapping (keys at top level or under ``frontend:``)."""
     if not isinstance(data, dict):
         raise UserError(f"{source}: expected a mapping with fast_threshold; got {type(data).__name__}")
-    if "fast_threshold" not in data and isinstance(data.get("frontend"), dict):
-        data = data["frontend"]
+    if "fast_threshold" not in data:  # configs/frontend presets: the knobs are under params:
+        for section in ("params", "frontend"):
+            if isinstance(data.get(section), dict) and "fast_threshold" in data[section]:
+                data = data[section]
+                break
     if "fast_threshold" not in data:
         raise UserError(f"{source}: no fast_threshold key; expected an OpenVINS preset "
                         "(fast_threshold, optional patch_size, ransac_px)")
@@ -221,7 +224,7 @@ def static_params(spec: str, preset_dir: Path = PRESET_DIR):
     """
     import yaml
 
-    from vo_rl.params import FrontendParams
+    from vo_rl.frontend.config import FrontendParams
 
     m = _EXPLICIT.match(spec)
     if m:
@@ -238,21 +241,159 @@ def static_params(spec: str, preset_dir: Path = PRESET_DIR):
         except yaml.YAMLError as e:
             raise UserError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
         values = _preset_from_mapping(data, str(path))
-    return check_static(FrontendParams(fast_threshold=int(values["fast_threshold"]),
-                                       patch_size=int(values["patch_size"]),
-                                       ransac_px=float(values["ransac_px"])), f"static:{spec}")
+    try:
+        return FrontendParams(fast_threshold=int(values["fast_threshold"]),
+                              patch_size=int(values["patch_size"]),
+                              ransac_px=float(values["ransac_px"]))
+    except UserError as e:
+        raise UserError(f"static:{spec}: {e}") from None
 
 
-def check_static(params, where: str):
-    """Raise UserError unless the parameters are within the frontend's ranges (Table I)."""
-    from vo_rl.params import FAST_THRESHOLDS, PATCH_SIZES_PX, RANSAC_PX
+# --------------------------------------------------------------------------------------------
+# PSO over the training split's reward
+# --------------------------------------------------------------------------------------------
 
-    check_range(f"{where}: fast_threshold", params.fast_threshold, int(FAST_THRESHOLDS[0]),
-                int(FAST_THRESHOLDS[-1]))
-    check_range(f"{where}: patch_size", params.patch_size, int(PATCH_SIZES_PX[0]),
-                int(PATCH_SIZES_PX[-1]))
-    if params.patch_size % 2 != 1:
-        raise UserError(f"{where}: patch_size = {params.patch_size}; expected an odd size")
-    check_range(f"{where}: ransac_px", params.ransac_px, 0.0, float(RANSAC_PX[-1]))
-    return params
+@dataclass(frozen=True)
+class TrainingReward:
+    """The PSO objective: mean reward of one static action over the training split.
 
+    Every evaluation plays the same frames with the same seeded regime schedule
+    (:func:`vo_rl.evaluate.play`, the env's loop), so two actions are compared on equal terms.
+    Picklable (plain data), so evaluations run in spawned processes.
+
+    Attributes:
+        refs: the training split's trajectories.
+        env_cfg: ``EnvConfig`` (its ``reward.s`` is the constraint multiplier optimised for).
+        seed: regime-schedule seed.
+    """
+
+    refs: tuple[Any, ...]
+    env_cfg: Any
+    seed: int = 0
+
+    def __call__(self, action: np.ndarray) -> float:
+        from vo_rl.evaluate import StaticController, mean_reward, play
+        from vo_rl.params import params_from_action
+
+        _single_thread()
+        params = params_from_action(np.asarray(action, dtype=np.float64))
+        return mean_reward(play(self.refs, self.env_cfg, self.seed, StaticController(params)))
+
+
+def _single_thread() -> None:
+    try:
+        import cv2
+
+        cv2.setNumThreads(1)  # one evaluation per core
+    except ImportError:  # pragma: no cover
+        pass
+
+
+def grid_key(action: np.ndarray) -> tuple[int, int, int]:
+    """Memoisation key of an action: its grid indices (equal indices, equal parameters)."""
+    from vo_rl.params import index_from_action
+
+    return index_from_action(action)
+
+
+def optimise_static(stores: Sequence[str], config: str, section: str, split: str, s: float | None,
+                    pso: PSOConfig, out: str | Path, *, progress: bool = True) -> dict[str, Any]:
+    """``vo-rl pso``: PSO of one static parameter set on ``split``; writes the result YAML.
+
+    Args:
+        stores: stores holding the split.
+        config, section: train.yaml and section (splits, env: reward, runtime model, schedule).
+        split: "train" (the paper) or "test".
+        s: constraint multiplier (None: the config's ``env.reward.s``).
+        pso: swarm settings (``pso.seed`` also seeds the regime schedule).
+        out: result YAML path.
+
+    Returns:
+        The mapping written to ``out``.
+    """
+    import dataclasses
+
+    import nevergrad as ng
+    import yaml
+
+    from vo_data.config import config_to_dict
+    from vo_rl import __version__
+    from vo_rl.params import params_from_action
+    from vo_rl.splits import resolve_split
+    from vo_rl.train import load_train_config
+
+    out = Path(out)
+    if out.suffix not in (".yaml", ".yml"):
+        raise UserError(f"--out {out}: expected a .yaml path")
+    tc = load_train_config(config, section)
+    env_cfg = tc.env
+    if s is not None:
+        env_cfg = dataclasses.replace(env_cfg, reward=dataclasses.replace(env_cfg.reward, s=float(s)))
+    stores = [x if "://" in x else str(Path(x).resolve()) for x in stores]
+    refs = resolve_split(stores, tc.splits, split, env_cfg.loader.schedule.regimes)
+    objective = TrainingReward(tuple(refs), env_cfg, pso.seed)
+    cb = None
+    bar = None
+    if progress:
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        bar = Progress(TextColumn("pso"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                       TextColumn("best {task.fields[best]:.4f}"), TimeElapsedColumn(), transient=True)
+        task = bar.add_task("pso", total=pso.budget, best=float("nan"))
+        cb = lambda done, total, best: bar.update(task, completed=done, best=best)  # noqa: E731
+    try:
+        if bar is not None:
+            bar.start()
+        res = maximize_pso(objective, pso, key=grid_key, progress=cb)
+    finally:
+        if bar is not None:
+            bar.stop()
+    p = params_from_action(res.best_action)
+    result = {
+        "method": "PSO",
+        "params": {"fast_threshold": p.fast_threshold, "patch_size": p.patch_size,
+                   "ransac_px": p.ransac_px},
+        "action": [float(v) for v in res.best_action],
+        "reward": res.best_reward,
+        "initial_swarm": {"best_reward": res.initial_best_reward, "mean_reward": res.initial_mean_reward},
+        "s": float(env_cfg.reward.s),
+        "budget": pso.budget, "particles": pso.particles, "seed": pso.seed, "workers": pso.workers,
+        "evaluations_unique": res.n_unique,
+        "data": list(stores), "split": split, "n_frames": int(sum(r.n_frames for r in refs)),
+        "trajectories": [r.name for r in refs],
+        "config": f"{config}:{section}", "env": config_to_dict(env_cfg),
+        "optimizer": f"nevergrad {ng.__version__} ConfiguredPSO(omega={pso.omega:.4f}, "
+                     f"phip={pso.phip:.4f}, phig={pso.phig:.4f})",
+        "producer": f"vo-adapt {__version__}",
+    }
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(yaml.safe_dump(result, sort_keys=False))
+    tmp.replace(out)
+    return result
+
+
+def load_pso_result(path: str | Path) -> dict[str, Any]:
+    """A ``vo-rl pso`` result YAML, with ``frontend_params`` (``FrontendParams``) added."""
+    import yaml
+
+    from vo_rl.frontend.config import FrontendParams
+
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: file not found; expected a result of `vo-rl pso`")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise UserError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("params"), dict) or "s" not in data:
+        raise UserError(f"{path}: no params/s; expected a result of `vo-rl pso`")
+    pr = data["params"]
+    try:
+        params = FrontendParams(fast_threshold=pr["fast_threshold"], patch_size=pr["patch_size"],
+                                ransac_px=pr["ransac_px"])
+    except KeyError as e:
+        raise UserError(f"{path}: params has no {e}; expected fast_threshold, patch_size, ransac_px") from None
+    except UserError as e:
+        raise UserError(f"{path}: params: {e}") from None
+    return dict(data, frontend_params=params)
