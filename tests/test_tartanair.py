@@ -240,8 +240,7 @@ def test_bad_pngs_raise_user_errors_naming_the_file(tmp_path):
     bad[idat + 6: idat + 14] = b"\xff" * 8
     corrupt = tmp_path / "corrupt.png"
     corrupt.write_bytes(bytes(bad))
-    with pytest.raises(UserError, match="corrupt"):
-        ta.read_rgb(corrupt)
+    _raises_naming(lambda: ta.read_rgb(corrupt), corrupt, "corrupt PNG", "CRC mismatch", "IDAT")
     _raises_naming(lambda: ta.read_rgb(tmp_path / "missing.png"), tmp_path / "missing.png", "not found")
 
 

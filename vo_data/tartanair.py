@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 import re
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -306,6 +307,25 @@ def _check_png_bytes(data: bytes, path: Path) -> None:
         raise UserError(f"{path}: not a PNG file (bad signature); expected a PNG image")
     if len(data) < 45 or PNG_IEND not in data[-16:]:
         raise UserError(f"{path}: truncated PNG (no IEND chunk at the end); expected a complete PNG")
+    _check_png_crc(data, path)
+
+
+def _check_png_crc(data: bytes, path: Path) -> None:
+    """Every chunk's CRC-32 matches (a few % of a decode). libpng prints its own stderr line
+    before OpenCV gives up on a corrupt file; checking first turns bit rot into one clear error."""
+    view = memoryview(data)
+    i, n = 8, len(data)
+    while i + 12 <= n:
+        end = i + 8 + int.from_bytes(view[i:i + 4], "big")
+        if end + 4 > n:
+            raise UserError(f"{path}: truncated PNG (chunk at byte {i} runs past the end); expected a "
+                            "complete PNG")
+        if zlib.crc32(view[i + 4:end]) != int.from_bytes(view[end:end + 4], "big"):
+            kind = bytes(view[i + 4:i + 8]).decode("ascii", "replace")
+            kind = kind if kind.isalpha() else "unnamed"
+            raise UserError(f"{path}: corrupt PNG (CRC mismatch in its {kind} chunk at byte {i}); "
+                            "expected an intact PNG")
+        i = end + 4
 
 
 def png_size(path: Path) -> tuple[int, int]:
