@@ -279,10 +279,10 @@ def frame_flow(depth0_m: np.ndarray, valid0: np.ndarray, T_world_c0: np.ndarray,
 
 @dataclass(frozen=True)
 class OutputFrame:
-    """One frame of the re-rendered sequence, with the flow from the previous output frame.
+    """One frame of the re-rendered sequence, with the flow from the previous output frame to it.
 
-    ``flow_px``/``flow_mask`` are None for the first frame. ``source_flow`` is True when the flow
-    is the source's own (both frames are consecutive source frames).
+    ``flow_px`` (H,W,2) float32 / ``flow_mask`` (H,W) uint8 are None for the first frame; they are
+    the source's own flow when both frames are consecutive source frames.
     """
 
     index: int
@@ -299,7 +299,7 @@ class OutputFrame:
 def render_sequence(read_source: Callable[[int], tuple[np.ndarray, np.ndarray]],
                     read_source_flow: Callable[[int], tuple[np.ndarray, np.ndarray]],
                     stamp_s: np.ndarray, T_world_cam: np.ndarray, K: np.ndarray, rate_hz: float,
-                    cfg: RenderConfig = RenderConfig(), start: int = 0) -> Iterator[OutputFrame]:
+                    cfg: RenderConfig = RenderConfig()) -> Iterator[OutputFrame]:
     """Stream a trajectory re-rendered at ``rate_hz``, holding at most two source frames.
 
     Args:
@@ -308,10 +308,8 @@ def render_sequence(read_source: Callable[[int], tuple[np.ndarray, np.ndarray]],
         read_source_flow: ``i -> (flow_px, flow_mask)`` of source flow i -> i+1; used only when two
             consecutive output frames are consecutive source frames (output rate = source rate).
         stamp_s: (N,) source stamps; T_world_cam: (N,4,4) source poses; K: (3,3).
-        start: first output index to yield (resuming); frames before it are not rendered, but
-            the frame before ``start`` is, to give ``start``'s incoming flow.
     Yields:
-        :class:`OutputFrame` for output indices ``start, start+1, ...`` in order.
+        :class:`OutputFrame` for every output stamp of :func:`output_timeline`, in order.
     """
     stamp_out, source_index = output_timeline(stamp_s, rate_hz)
     poses = interpolate_poses(T_world_cam, stamp_s, stamp_out, source_index)
@@ -333,8 +331,8 @@ def render_sequence(read_source: Callable[[int], tuple[np.ndarray, np.ndarray]],
             return RenderedFrame(src.rgb, src.depth_m, np.ones(src.depth_m.shape, np.bool_))
         return render_between(source(i), source(i + 1), s - i, poses[k], K, cfg)
 
-    prev = render(start - 1) if start > 0 else None
-    for k in range(start, len(stamp_out)):
+    prev = None
+    for k in range(len(stamp_out)):
         cur = render(k)
         flow = mask = None
         if prev is not None:

@@ -1,0 +1,304 @@
+"""Upsample: re-render every complete trajectory of a store at a higher frame rate, store to store.
+
+Per trajectory (one task, run in parallel over trajectories by :mod:`vo_data.parallel`), the
+output group has the input's key and layout at ``rate_hz`` (see :mod:`vo_data.render` for what
+each frame is), plus ``valid`` (T,H,W) bool (False at filled holes) and ``source_index`` (T,)
+float64 (the fractional source frame of each output frame). Its attrs record ``rate_hz``, the
+source store and trajectory (``source``, ``source_store``, ``source_trajectory``,
+``source_rate_hz``), and ``stages`` = the source's stages followed by this one with its config.
+
+Streaming: the renderer holds two source frames; the reader keeps at most two source chunks
+decoded and the writer one output chunk, so memory is bounded whatever T is. Output blocks are
+written as whole chunks (the source's chunk length).
+
+Resumable and idempotent, like convert: a group is created incomplete, written front to back and
+marked complete last. A rerun skips groups complete with the same config, re-creates incomplete
+ones (an interrupted run's leftovers) and produces the same bytes, since nothing depends on the
+worker count or order. A group complete with another config is refused: use another OUT store.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from vo_data import __version__, store
+from vo_data.config import check_range, config_to_dict
+from vo_data.errors import UserError
+from vo_data.render import RenderConfig
+
+STAGE = "upsample"
+#: Bump when anything changes the bytes a trajectory gets for the same config.
+UPSAMPLE_VERSION = 1
+#: Relative slack when comparing the requested rate with the source rate.
+RATE_RTOL = 1e-9
+
+
+@dataclass(frozen=True)
+class UpsampleConfig:
+    """What determines an upsampled trajectory's bytes (recorded in its ``stages`` attr).
+
+    Attributes:
+        rate_hz: output frame rate, Hz (> 0 and at least the source rate; equal reproduces it).
+        render: renderer tolerances.
+    """
+
+    rate_hz: float = 40.0
+    render: RenderConfig = field(default_factory=RenderConfig)
+
+    def __post_init__(self) -> None:
+        check_range("rate_hz", self.rate_hz, 0.0, None, lo_open=True)
+
+
+def stage_config(config: UpsampleConfig) -> dict:
+    """The JSON config recorded in the ``stages`` attr (everything that affects the bytes)."""
+    return {**config_to_dict(config), "upsample_version": UPSAMPLE_VERSION}
+
+
+@dataclass(frozen=True)
+class UpsampleTask:
+    """One trajectory to re-render (picklable: travels to dask workers)."""
+
+    key: str
+    in_url: str
+    out_url: str
+    config: UpsampleConfig
+    single_thread: bool = False  # one OpenCV/numba thread (a dask worker; parallelism is over tasks)
+
+
+@dataclass(frozen=True)
+class UpsampleOutcome:
+    """What happened to one trajectory: ``status`` is upsampled, skipped or failed."""
+
+    key: str
+    status: str
+    frames: int = 0
+    error: str = ""
+
+
+@dataclass
+class UpsampleReport:
+    """The outcome of a whole run, in trajectory order."""
+
+    outcomes: list[UpsampleOutcome] = field(default_factory=list)
+
+    @property
+    def failures(self) -> list[UpsampleOutcome]:
+        return [o for o in self.outcomes if o.status == "failed"]
+
+    def count(self, status: str) -> int:
+        return sum(o.status == status for o in self.outcomes)
+
+
+class _ChunkReader:
+    """Frame-by-frame reads of a zarr array that decode each chunk once (two chunks kept)."""
+
+    def __init__(self, arr) -> None:
+        self.arr = arr
+        self.chunk = int(arr.chunks[0])
+        self.blocks: dict[int, np.ndarray] = {}
+
+    def __call__(self, i: int) -> np.ndarray:
+        c = i // self.chunk
+        if c not in self.blocks:
+            for old in [b for b in self.blocks if b < c - 1]:
+                del self.blocks[old]
+            self.blocks[c] = np.asarray(self.arr[c * self.chunk:(c + 1) * self.chunk])
+        return self.blocks[c][i - c * self.chunk]
+
+
+class _ChunkWriter:
+    """Collects frames of one array and writes each whole chunk as soon as it is full."""
+
+    def __init__(self, arr) -> None:
+        self.arr = arr
+        self.chunk = int(arr.chunks[0])
+        self.n = int(arr.shape[0])
+        self.start = 0
+        self.buf = np.empty((min(self.chunk, max(self.n, 1)),) + tuple(arr.shape[1:]), arr.dtype)
+        self.fill = 0
+
+    def put(self, frame: np.ndarray) -> None:
+        self.buf[self.fill] = frame
+        self.fill += 1
+        if self.fill == self.chunk or self.start + self.fill == self.n:
+            store.write_frames(self.arr, self.start, self.buf[:self.fill])
+            self.start += self.fill
+            self.fill = 0
+
+
+def source_rate(group, where: str) -> float:
+    """The ``rate_hz`` attr of a source trajectory group (UserError when missing or not > 0)."""
+    rate = group.attrs.get("rate_hz")
+    if not isinstance(rate, (int, float)) or not rate > 0:
+        raise UserError(f"{where}: rate_hz attr is {rate!r}; expected a positive frame rate")
+    return float(rate)
+
+
+def check_rate(rate_hz: float, src_rate_hz: float, where: str) -> None:
+    """UserError unless the output rate is at least the source rate."""
+    if rate_hz < src_rate_hz * (1.0 - RATE_RTOL):
+        raise UserError(f"--rate-hz {rate_hz:g} is below the source rate {src_rate_hz:g} Hz of "
+                        f"{where}; expected a rate >= {src_rate_hz:g} Hz (upsampling only)")
+
+
+def upsample_trajectory(task: UpsampleTask, progress: Callable[[int], None] | None = None) -> UpsampleOutcome:
+    """Re-render one trajectory into the output store (a task for :func:`run_tasks`).
+
+    Returns a failed outcome (with the one-line message) for a UserError instead of raising, so
+    the other trajectories of the run carry on.
+    """
+    if task.single_thread:
+        import cv2
+        import numba
+
+        cv2.setNumThreads(1)
+        numba.set_num_threads(1)
+    try:
+        src_root = store.open_store(task.in_url, "r")
+        src = store.trajectory_group(src_root, task.key)
+        where = f"{task.in_url}/{task.key}"
+        if not store.is_complete(src):
+            raise UserError(f"{where}: source trajectory is incomplete; expected a complete one "
+                            "(rerun the stage that writes it)")
+        check_rate(task.config.rate_hz, source_rate(src, where), where)
+        out_root = store.open_store(task.out_url, "r+")
+        if store.has_trajectory(out_root, task.key):
+            group = out_root[task.key]
+            if store.is_complete(group):
+                done = store.stage_record(group, STAGE)
+                if done is not None and done.get("config") != stage_config(task.config):
+                    raise UserError(f"{task.out_url}/{task.key}: already upsampled with "
+                                    f"{done.get('config')}; expected the same options as now "
+                                    f"({stage_config(task.config)}); use a new OUT store")
+                return UpsampleOutcome(task.key, "skipped", int(group["stamp_s"].shape[0]))
+        n = _write(src, out_root, task, progress)
+        return UpsampleOutcome(task.key, "upsampled", n)
+    except UserError as e:
+        return UpsampleOutcome(task.key, "failed", 0, str(e))
+
+
+def _write(src, out_root, task: UpsampleTask, progress: Callable[[int], None] | None) -> int:
+    from vo_data.render import interpolate_poses, output_timeline, render_sequence
+
+    where = f"{task.in_url}/{task.key}"
+    cfg = task.config
+    t_src, h, w = (int(s) for s in src["rgb"].shape[:3])
+    stamp_src = np.asarray(src["stamp_s"][:], dtype=np.float64)
+    T_src = np.asarray(src["T_world_cam"][:], dtype=np.float64)
+    K = np.asarray(src.attrs["K"], dtype=np.float64)
+    try:
+        stamp_out, source_index = output_timeline(stamp_src, cfg.rate_hz)
+    except ValueError as e:
+        raise UserError(f"{where}/stamp_s: {e}; expected strictly increasing stamps") from None
+    t = len(stamp_out)
+    attrs = {k: src.attrs[k] for k in store.TRAJECTORY_ATTRS}
+    attrs.update(rate_hz=float(cfg.rate_hz), source=f"{task.in_url}/{task.key}", source_store=task.in_url,
+                 source_trajectory=task.key, source_rate_hz=source_rate(src, where),
+                 stages=list(src.attrs.get("stages", [])))
+    arrays = {**store.base_arrays(t, h, w), "valid": ((t, h, w), np.dtype(bool)),
+              "source_index": ((t,), np.dtype(np.float64))}
+    group = store.begin_trajectory(out_root, task.key, attrs, arrays, int(src["rgb"].chunks[0]))
+    store.write_frames(group["stamp_s"], 0, stamp_out)
+    store.write_frames(group["source_index"], 0, source_index)
+    store.write_frames(group["T_world_cam"], 0, interpolate_poses(T_src, stamp_src, stamp_out, source_index))
+
+    rgb_in, depth_in = _ChunkReader(src["rgb"]), _ChunkReader(src["depth_m"])
+    flow_in, mask_in = _ChunkReader(src["flow_px"]), _ChunkReader(src["flow_mask"])
+    out = {name: _ChunkWriter(group[name]) for name in ("rgb", "depth_m", "valid", "flow_px", "flow_mask")}
+    frames = render_sequence(lambda i: (rgb_in(i), depth_in(i)), lambda i: (flow_in(i), mask_in(i)),
+                             stamp_src, T_src, K, cfg.rate_hz, cfg.render)
+    for f in frames:
+        out["rgb"].put(f.rgb)
+        out["depth_m"].put(f.depth_m)
+        out["valid"].put(f.valid)
+        if f.flow_px is not None:
+            out["flow_px"].put(f.flow_px)
+            out["flow_mask"].put(f.flow_mask)
+        if progress is not None:
+            progress(1)
+    store.append_stage(group, STAGE, stage_config(cfg), __version__)
+    store.mark_complete(group)
+    return t
+
+
+def _progress_bar():
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    console = Console(stderr=True)
+    return Progress(TextColumn("upsample"), BarColumn(), MofNCompleteColumn(), TextColumn("frames"),
+                    TimeRemainingColumn(), console=console, disable=not console.is_terminal, transient=True)
+
+
+def _check_url(url: str, workers: int, scheduler: str | None) -> str:
+    if url.startswith("memory://") and (workers > 1 or scheduler):
+        raise UserError(f"{url}: a memory:// store lives in one process; expected --workers 1 "
+                        "without --scheduler, or a path/URL every worker can reach")
+    if "://" not in url:
+        return str(Path(url).resolve())  # workers may run elsewhere: no relative paths
+    return url
+
+
+def upsample(in_url: str | Path, out_url: str | Path, config: UpsampleConfig = UpsampleConfig(), *,
+             trajectories: list[str] | None = None, workers: int = 1, scheduler: str | None = None,
+             show_progress: bool = True) -> UpsampleReport:
+    """Re-render trajectories of the store at ``in_url`` at ``config.rate_hz`` into ``out_url``.
+
+    Args:
+        trajectories: keys to re-render (default: every trajectory of IN; incomplete ones are
+            reported as failed, the complete ones are still done).
+    Returns the per-trajectory outcomes; the caller decides how to report failures (the CLI
+    prints one line each and exits 2).
+    Raises:
+        UserError: IN is not a store (or another schema version), OUT is IN or not usable, no
+            trajectory to do, a requested trajectory is missing, or the rate is below a source
+            trajectory's rate (checked for all before anything is written).
+    """
+    from vo_data.parallel import run_tasks
+
+    src_url = _check_url(str(in_url), workers, scheduler)
+    dst_url = _check_url(str(out_url), workers, scheduler)
+    if src_url == dst_url:
+        raise UserError(f"{out_url}: OUT_STORE is IN_STORE; expected a new store for the "
+                        f"{config.rate_hz:g} Hz trajectories")
+    src_root = store.open_store(src_url, "r")
+    if trajectories:
+        keys = list(dict.fromkeys(trajectories))
+        for k in keys:
+            store.trajectory_group(src_root, k)  # UserError naming the store when missing
+    else:
+        keys = store.list_trajectories(src_root, complete_only=False)
+        if not keys:
+            raise UserError(f"{in_url}: no trajectory; expected a store written by `vo-data convert`")
+    for k in keys:
+        g = src_root[k]
+        if store.is_complete(g):
+            check_rate(config.rate_hz, source_rate(g, f"{in_url}/{k}"), f"{in_url}/{k}")
+    store.create_store(dst_url)  # also drops stale consolidated metadata before any worker writes
+    serial = scheduler is None and (workers == 1 or len(keys) <= 1)
+    tasks = [UpsampleTask(k, src_url, dst_url, config, single_thread=not serial) for k in keys]
+    totals = []
+    for k in keys:
+        g = src_root[k]
+        try:
+            stamps = np.asarray(g["stamp_s"][:], dtype=np.float64)
+            totals.append(int(np.floor((stamps[-1] - stamps[0]) * config.rate_hz + 1e-6)) + 1)
+        except (KeyError, IndexError):
+            totals.append(0)
+    report = UpsampleReport()
+    with _progress_bar() as bar:
+        bar_id = bar.add_task("upsample", total=sum(totals) or None, visible=show_progress)
+
+        def on_done(i: int, outcome: UpsampleOutcome) -> None:
+            if not serial or outcome.status != "upsampled":
+                bar.advance(bar_id, totals[i])
+
+        outcomes = run_tasks(upsample_trajectory, tasks, workers=workers, scheduler=scheduler,
+                             on_done=on_done, progress=lambda n: bar.advance(bar_id, n))
+    report.outcomes = list(outcomes)
+    store.consolidate(dst_url)
+    return report
