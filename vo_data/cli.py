@@ -181,6 +181,40 @@ def synth(
           f"complete (env {env}, {frames} frames, {size}x{size} px, {rate_hz:g} Hz, seed {seed})")
 
 
+@app.command()
+def upsample(
+    in_store: str = typer.Argument(..., help="Source vo-adapt store (path or URL), e.g. the 10 Hz "
+                                   "store written by `vo-data convert`."),
+    out_store: str = typer.Argument(..., help="Output store (path or URL) for the re-rendered "
+                                    "trajectories, same keys and layout. An existing one is resumed."),
+    rate_hz: float = typer.Option(40.0, "--rate-hz", help="Output frame rate in Hz, at least the "
+                                  "source rate (equal reproduces the source; need not be a multiple)."),
+    trajectory: list[str] = typer.Option(None, "--trajectory", help="Only this trajectory key "
+                                         "(env/difficulty/name); repeatable. Default: all."),
+    workers: int = typer.Option(1, "--workers", min=1, help="Local dask worker processes "
+                                "(1: run in this process, no dask)."),
+    scheduler: str = typer.Option(None, "--scheduler", help="Address of a running dask scheduler "
+                                  "(tcp://host:8786) to use instead of a local cluster."),
+) -> None:
+    """Re-render every complete trajectory of IN_STORE at --rate-hz into OUT_STORE (resumable).
+
+    Poses: cubic-spline translation, slerp rotation. Images: both neighbouring source frames
+    depth-warped to the new pose and blended; pixels neither source sees are filled and marked in
+    `valid`. Depth and flow are re-derived; frames at source stamps are the source's bytes.
+    """
+    from vo_data.stages.upsample import UpsampleConfig, upsample as run_upsample
+
+    cfg = UpsampleConfig(rate_hz=rate_hz)
+    report = run_upsample(in_store, out_store, cfg, trajectories=trajectory or None,
+                          workers=workers, scheduler=scheduler)
+    for f in report.failures:
+        print(f"vo-data: error: {f.error}", file=sys.stderr)
+    print(f"{out_store}: {report.count('upsampled')} upsampled to {rate_hz:g} Hz, "
+          f"{report.count('skipped')} already complete, {report.count('failed')} failed")
+    if report.failures:
+        raise typer.Exit(UserError.exit_code)
+
+
 def main() -> None:
     """Console entry point: user mistakes become one line on stderr and exit code 2."""
     try:
