@@ -5,7 +5,7 @@ the paper's runtime model needs (n_klt). The kernel follows OpenCV's ``LKTracker
 arithmetic so that both agree to a small fraction of a pixel:
 
 * per point and level, a window template of the previous level and its Scharr gradients,
-  sampled bilinearly with 14-bit integer weights (intensities kept x32, as OpenCV does);
+  sampled bilinearly with 14-bit integer weights and OpenCV's descaling (intensities kept x32);
 * the 2x2 structure tensor; a point whose minimum eigenvalue / (win*win) (after OpenCV's 2**-20
   scaling) is below ``min_eig``, or whose determinant is < FLT_EPSILON, or whose window leaves
   the padded level, is skipped at that level and *lost only if that happens at level 0*;
@@ -15,6 +15,11 @@ arithmetic so that both agree to a small fraction of a pixel:
   estimate doubled from level to level.
 
 One iteration is one computed update; ``iters[i]`` sums them over all levels for point i.
+
+Speed: the window loops run in float32 on integer values (exact for the intensities; sums are
+float like OpenCV's) with ``fastmath`` so LLVM vectorises them, in fixed chunks of 16 pixels
+(a window row of ``win`` px is padded to a multiple of 16 with zero-gradient lanes), into
+buffers allocated once per call; the previous frame's pyramid and gradients come prebuilt.
 """
 
 from __future__ import annotations
@@ -24,7 +29,80 @@ from numba import njit
 
 from vo_rl.frontend.pyramid import Pyramid
 
-_F32 = np.float32
+LANES = 16  # window rows are processed in chunks of 16 pixels (one AVX-512 / two AVX2 vectors)
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _template(img, gx, gy, r00, s, win, wp, w00, w01, w10, w11, lane_mask, tmpl, tgx, tgy):
+    """Bilinear window of the previous level (x32) and its gradients; structure-tensor sums.
+
+    Rows are stored with stride ``wp`` (win rounded up to LANES); lanes past ``win`` get zero
+    gradients so they add nothing to any sum. Integer-valued float32 arithmetic reproduces
+    OpenCV's fixed point: 14-bit integer weights, intensity sums below 2**24 (exact), floor
+    descaling.
+    """
+    r9 = np.float32(256.0)
+    s9 = np.float32(1.0 / 512.0)
+    r14 = np.float32(8192.0)
+    s14 = np.float32(1.0 / 16384.0)
+    a11 = np.float32(0.0)
+    a12 = np.float32(0.0)
+    a22 = np.float32(0.0)
+    for y in range(win):
+        for c in range(0, wp, LANES):
+            r0 = r00 + y * s + c
+            i0 = img[r0:r0 + LANES + 1]
+            i1 = img[r0 + s:r0 + s + LANES + 1]
+            gx0 = gx[r0:r0 + LANES + 1]
+            gx1 = gx[r0 + s:r0 + s + LANES + 1]
+            gy0 = gy[r0:r0 + LANES + 1]
+            gy1 = gy[r0 + s:r0 + s + LANES + 1]
+            o = y * wp + c
+            t_row = tmpl[o:o + LANES]
+            tx_row = tgx[o:o + LANES]
+            ty_row = tgy[o:o + LANES]
+            m_row = lane_mask[c:c + LANES]
+            for x in range(LANES):
+                iv = np.floor((np.float32(i0[x]) * w00 + np.float32(i0[x + 1]) * w01
+                               + np.float32(i1[x]) * w10 + np.float32(i1[x + 1]) * w11 + r9) * s9)
+                gxv = np.floor((np.float32(gx0[x]) * w00 + np.float32(gx0[x + 1]) * w01
+                                + np.float32(gx1[x]) * w10 + np.float32(gx1[x + 1]) * w11 + r14)
+                               * s14) * m_row[x]
+                gyv = np.floor((np.float32(gy0[x]) * w00 + np.float32(gy0[x + 1]) * w01
+                                + np.float32(gy1[x]) * w10 + np.float32(gy1[x + 1]) * w11 + r14)
+                               * s14) * m_row[x]
+                t_row[x] = iv
+                tx_row[x] = gxv
+                ty_row[x] = gyv
+                a11 += gxv * gxv
+                a12 += gxv * gyv
+                a22 += gyv * gyv
+    return a11, a12, a22
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _residual(img, r00, s, win, wp, w00, w01, w10, w11, tmpl, tgx, tgy):
+    """Mismatch-gradient sums b = sum (J(x + d) - I(x)) * grad I(x) over the window (x32 units)."""
+    r9 = np.float32(256.0)
+    s9 = np.float32(1.0 / 512.0)
+    b1 = np.float32(0.0)
+    b2 = np.float32(0.0)
+    for y in range(win):
+        for c in range(0, wp, LANES):
+            r0 = r00 + y * s + c
+            j0 = img[r0:r0 + LANES + 1]
+            j1 = img[r0 + s:r0 + s + LANES + 1]
+            o = y * wp + c
+            t_row = tmpl[o:o + LANES]
+            tx_row = tgx[o:o + LANES]
+            ty_row = tgy[o:o + LANES]
+            for x in range(LANES):
+                jv = np.floor((np.float32(j0[x]) * w00 + np.float32(j0[x + 1]) * w01
+                               + np.float32(j1[x]) * w10 + np.float32(j1[x + 1]) * w11 + r9) * s9)
+                diff = jv - t_row[x]
+                b1 += diff * tx_row[x]
+                b2 += diff * ty_row[x]
+    return b1, b2
 
 
 @njit(cache=True, nogil=True)
@@ -32,9 +110,12 @@ def _lk_kernel(prev_img, prev_gx, prev_gy, next_img, offset, height, width, stri
                max_level, prev_pts, next_pts, win, max_iter, eps_sq, min_eig, status, iters):
     n = prev_pts.shape[0]
     area = win * win
-    tmpl = np.empty(area, np.int32)
-    tgx = np.empty(area, np.int32)
-    tgy = np.empty(area, np.int32)
+    wp = ((win + LANES - 1) // LANES) * LANES
+    tmpl = np.zeros(win * wp, np.float32)
+    tgx = np.zeros(win * wp, np.float32)
+    tgy = np.zeros(win * wp, np.float32)
+    lane_mask = np.zeros(wp, np.float32)
+    lane_mask[:win] = 1.0
     one = np.float32(1.0)
     two = np.float32(2.0)
     wscale = np.float32(1 << 14)
@@ -43,8 +124,6 @@ def _lk_kernel(prev_img, prev_gx, prev_gy, next_img, offset, height, width, stri
     half = np.float32((win - 1) * 0.5)
     min_eig_f = np.float32(min_eig)
     area_f2 = np.float32(2 * area)
-    r9 = np.int32(1 << 8)
-    r14 = np.int32(1 << 13)
     for i in range(n):
         status[i] = 1
         count = 0
@@ -76,42 +155,13 @@ def _lk_kernel(prev_img, prev_gx, prev_gy, next_img, offset, height, width, stri
             w01 = np.int32(np.rint(a * (one - b) * wscale))
             w10 = np.int32(np.rint((one - a) * b * wscale))
             w11 = np.int32(16384) - w00 - w01 - w10
-            sa11 = np.int64(0)
-            sa12 = np.int64(0)
-            sa22 = np.int64(0)
-            for y in range(win):
-                r0 = base + (ipy + y) * s + ipx
-                i0 = prev_img[r0:r0 + win + 1]
-                i1 = prev_img[r0 + s:r0 + s + win + 1]
-                gx0 = prev_gx[r0:r0 + win + 1]
-                gx1 = prev_gx[r0 + s:r0 + s + win + 1]
-                gy0 = prev_gy[r0:r0 + win + 1]
-                gy1 = prev_gy[r0 + s:r0 + s + win + 1]
-                t_row = tmpl[y * win:(y + 1) * win]
-                tx_row = tgx[y * win:(y + 1) * win]
-                ty_row = tgy[y * win:(y + 1) * win]
-                ra11 = 0
-                ra12 = 0
-                ra22 = 0
-                for x in range(win):
-                    iv = (np.int32(i0[x]) * w00 + np.int32(i0[x + 1]) * w01
-                          + np.int32(i1[x]) * w10 + np.int32(i1[x + 1]) * w11 + r9) >> 9
-                    gxv = (np.int32(gx0[x]) * w00 + np.int32(gx0[x + 1]) * w01
-                           + np.int32(gx1[x]) * w10 + np.int32(gx1[x + 1]) * w11 + r14) >> 14
-                    gyv = (np.int32(gy0[x]) * w00 + np.int32(gy0[x + 1]) * w01
-                           + np.int32(gy1[x]) * w10 + np.int32(gy1[x + 1]) * w11 + r14) >> 14
-                    t_row[x] = iv
-                    tx_row[x] = gxv
-                    ty_row[x] = gyv
-                    ra11 += gxv * gxv
-                    ra12 += gxv * gyv
-                    ra22 += gyv * gyv
-                sa11 += ra11
-                sa12 += ra12
-                sa22 += ra22
-            a11 = np.float32(sa11) * flt_scale
-            a12 = np.float32(sa12) * flt_scale
-            a22 = np.float32(sa22) * flt_scale
+            r00 = base + ipy * s + ipx
+            sa11, sa12, sa22 = _template(prev_img, prev_gx, prev_gy, r00, s, win, wp,
+                                         np.float32(w00), np.float32(w01), np.float32(w10),
+                                         np.float32(w11), lane_mask, tmpl, tgx, tgy)
+            a11 = sa11 * flt_scale
+            a12 = sa12 * flt_scale
+            a22 = sa22 * flt_scale
             det = a11 * a22 - a12 * a12
             mineig = (a22 + a11 - np.sqrt((a11 - a22) * (a11 - a22) + np.float32(4.0) * a12 * a12)) / area_f2
             if mineig < min_eig_f or det < flt_eps:
@@ -136,27 +186,10 @@ def _lk_kernel(prev_img, prev_gx, prev_gy, next_img, offset, height, width, stri
                 v01 = np.int32(np.rint(a * (one - b) * wscale))
                 v10 = np.int32(np.rint((one - a) * b * wscale))
                 v11 = np.int32(16384) - v00 - v01 - v10
-                sb1 = np.int64(0)
-                sb2 = np.int64(0)
-                for y in range(win):
-                    r0 = base + (iny + y) * s + inx
-                    j0 = next_img[r0:r0 + win + 1]
-                    j1 = next_img[r0 + s:r0 + s + win + 1]
-                    t_row = tmpl[y * win:(y + 1) * win]
-                    tx_row = tgx[y * win:(y + 1) * win]
-                    ty_row = tgy[y * win:(y + 1) * win]
-                    rb1 = 0
-                    rb2 = 0
-                    for x in range(win):
-                        jv = (np.int32(j0[x]) * v00 + np.int32(j0[x + 1]) * v01
-                              + np.int32(j1[x]) * v10 + np.int32(j1[x + 1]) * v11 + r9) >> 9
-                        diff = jv - t_row[x]
-                        rb1 += diff * tx_row[x]
-                        rb2 += diff * ty_row[x]
-                    sb1 += rb1
-                    sb2 += rb2
-                b1 = np.float32(sb1) * flt_scale
-                b2 = np.float32(sb2) * flt_scale
+                sb1, sb2 = _residual(next_img, base + iny * s + inx, s, win, wp, np.float32(v00),
+                                     np.float32(v01), np.float32(v10), np.float32(v11), tmpl, tgx, tgy)
+                b1 = sb1 * flt_scale
+                b2 = sb2 * flt_scale
                 dx = (a12 * b2 - a22 * b1) * inv_det
                 dy = (a12 * b1 - a11 * b2) * inv_det
                 nx = nx + dx
@@ -197,8 +230,9 @@ def track_klt(prev: Pyramid, nxt: Pyramid, prev_pts: np.ndarray, init_pts: np.nd
     if prev.offset.shape != nxt.offset.shape or not np.array_equal(prev.offset, nxt.offset) \
             or prev.pad != nxt.pad:
         raise ValueError("pyramids differ in layout")
-    if not 3 <= win < prev.pad:
-        raise ValueError(f"window {win} must be in [3, {prev.pad - 1}]")
+    wp = -(-win // LANES) * LANES
+    if not 3 <= win or wp > prev.pad:
+        raise ValueError(f"window {win} too large for the pyramid border {prev.pad}")
     if not 0 <= max_level < prev.n_levels:
         raise ValueError(f"max_level {max_level} outside the {prev.n_levels} levels present")
     p0 = np.ascontiguousarray(prev_pts, dtype=np.float32).reshape(-1, 2)

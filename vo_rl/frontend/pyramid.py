@@ -21,7 +21,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-# Largest KLT window (41) + 1 for the bilinear neighbour, rounded up.
+# The KLT kernel reads window rows in chunks of 16 px plus one bilinear neighbour: a 41 px
+# window reads 48 + 1 columns from its left edge, which may start 41 px left of the image.
 DEFAULT_PAD = 48
 MIN_LEVEL_SIZE = 4  # levels not larger than the smallest window (3) are never used
 

@@ -1,0 +1,237 @@
+"""Per-frame time of the numba KLT frontend against an OpenCV-only frontend on the same frames.
+
+The OpenCV-only frontend is the same OpenVINS pipeline with the two counted kernels replaced by
+OpenCV (``cv2.calcOpticalFlowPyrLK`` on images, which rebuilds both pyramids each call, and
+``cv2.findFundamentalMat(FM_RANSAC)``): same equalisation, same grid FAST top-up, same
+parameters. Both run over the same frames (a textured mosaic under smooth rotation, zoom and
+translation); the figure is the ratio of median per-frame process CPU times (both single-threaded
+by default, so CPU time is the work done and is robust to shared cores; the wall-clock ratio
+is printed too), goal <= 1.5. A second
+figure times just KLT and RANSAC of both on *identical* inputs (the points our frontend tracked
+in each frame). Peak memory: tracemalloc peak of one pass of each, and the process max RSS.
+
+    .venv/bin/python benchmarks/bench_frontend.py [--frames 40] [--size 640] [--repeats 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import time
+import tracemalloc
+
+import cv2
+import numpy as np
+from skimage import data
+
+from vo_rl.frontend import FrontendConfig, FrontendParams, KLTFrontend
+from vo_rl.frontend.fast_grid import GridDetector
+from vo_rl.frontend.ransac import ransac_fundamental
+
+SECTIONS = ("equalise", "pyramid", "detect", "klt", "ransac", "total")
+
+
+def make_frames(n: int, size: int) -> list[np.ndarray]:
+    """Frames of a 2.2*size mosaic of skimage textures under smooth similarity motion."""
+    tiles = [data.camera(), data.brick(), data.gravel(), data.grass(),
+             cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2GRAY), data.moon(), data.coins()[:300, :300],
+             cv2.cvtColor(data.coffee(), cv2.COLOR_RGB2GRAY)[:400, :400], data.text()[:170, :170]]
+    big = int(2.2 * size)
+    cell = big // 3
+    mosaic = np.zeros((big, big), np.uint8)
+    for i, t in enumerate(tiles):
+        r, c = divmod(i, 3)
+        mosaic[r * cell:(r + 1) * cell, c * cell:(c + 1) * cell] = cv2.resize(t, (cell, cell))
+    frames = []
+    for t in range(n):
+        s = t / max(n - 1, 1)
+        ang = 6.0 * np.sin(2 * np.pi * s)
+        zoom = 1.0 + 0.08 * np.sin(np.pi * s)
+        m = cv2.getRotationMatrix2D((big / 2, big / 2), ang, zoom)
+        m[:, 2] -= (big - size) / 2 + np.array([60 * np.sin(2 * np.pi * s), 40 * s * 2 - 40])
+        frames.append(cv2.warpAffine(mosaic, m, (size, size), flags=cv2.INTER_LINEAR))
+    return frames
+
+
+class OpenCVFrontend:
+    """The same OpenVINS pipeline with OpenCV's LK and RANSAC (no counters)."""
+
+    def __init__(self, cfg: FrontendConfig, K: np.ndarray) -> None:
+        self.cfg, self.K = cfg, K
+        self.det = GridDetector(cfg)
+        self.prev_eq = None
+        self.pts = np.zeros((0, 2), np.float32)
+
+    def update(self, gray: np.ndarray, p: FrontendParams) -> tuple[int, dict[str, float]]:
+        cfg, K = self.cfg, self.K
+        times = dict.fromkeys(SECTIONS, 0.0)
+        t0 = time.perf_counter()
+        eq = cv2.equalizeHist(gray)
+        times["equalise"] = time.perf_counter() - t0
+        h, w = gray.shape
+        if len(self.pts) == 0:
+            t = time.perf_counter()
+            _, self.pts = self.det.top_up(eq, self.pts, p.fast_threshold)
+            times["detect"] = time.perf_counter() - t
+        else:
+            t = time.perf_counter()
+            keep, new = self.det.top_up(self.prev_eq, self.pts, p.fast_threshold)
+            p0 = np.concatenate([self.pts[keep], new]).astype(np.float32)
+            times["detect"] = time.perf_counter() - t
+            t = time.perf_counter()
+            crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.klt_max_iter, cfg.klt_eps)
+            p1, st, _ = cv2.calcOpticalFlowPyrLK(self.prev_eq, eq, p0, p0.copy(),
+                                                 winSize=(p.patch_size, p.patch_size),
+                                                 maxLevel=cfg.pyr_levels, criteria=crit,
+                                                 flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+            p1 = p1.reshape(-1, 2)
+            times["klt"] = time.perf_counter() - t
+            t = time.perf_counter()
+            inl = np.ones(len(p0), bool)
+            if len(p0) >= cfg.ransac_min_points:
+                n0 = ((p0 - K[:2, 2]) / np.diag(K)[:2]).astype(np.float32)
+                n1 = ((p1 - K[:2, 2]) / np.diag(K)[:2]).astype(np.float32)
+                _, m = cv2.findFundamentalMat(n0, n1, cv2.FM_RANSAC,
+                                              p.ransac_px / K[:2, :2].diagonal().max(),
+                                              cfg.ransac_confidence)
+                inl = m.ravel().astype(bool) if m is not None else np.zeros(len(p0), bool)
+            times["ransac"] = time.perf_counter() - t
+            inside = (p1[:, 0] >= 0) & (p1[:, 1] >= 0) & (p1[:, 0].astype(int) < w) & (p1[:, 1].astype(int) < h)
+            self.pts = p1[st.ravel().astype(bool) & inl & inside]
+        self.prev_eq = eq
+        times["total"] = time.perf_counter() - t0
+        return len(self.pts), times
+
+
+def run_ours(frames, cfg, K, p):
+    fe = KLTFrontend(cfg, K)
+    rows, stats, inputs = [], [], []
+    for f in frames:
+        c = time.process_time()
+        r = fe.update(f, p)
+        rows.append(dict(r.timings_s, cpu=time.process_time() - c))
+        stats.append((r.n_features, r.n_tracked, r.n_klt, r.n_ransac, r.N_ransac))
+        inputs.append(r)
+    return rows, stats, inputs
+
+
+def run_cv(frames, cfg, K, p):
+    fe = OpenCVFrontend(cfg, K)
+    rows, n = [], []
+    for f in frames:
+        c = time.process_time()
+        k, t = fe.update(f, p)
+        rows.append(dict(t, cpu=time.process_time() - c))
+        n.append(k)
+    return rows, n
+
+
+def same_input_kernels(frames, cfg, K, p, size):
+    """KLT and RANSAC of both on the exact points our frontend handed to them."""
+    from vo_rl.frontend.klt import track_klt
+    from vo_rl.frontend.pyramid import build_pyramid, levels_for_window
+
+    fe = KLTFrontend(cfg, K)
+    eqs = [cv2.equalizeHist(f) for f in frames]
+    pyrs = [build_pyramid(e, cfg.pyr_levels) for e in eqs]
+    lvl = levels_for_window(size, size, p.patch_size, cfg.pyr_levels)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.klt_max_iter, cfg.klt_eps)
+    t_mk = t_ck = t_mr = t_cr = 0.0
+    agree = total = 0
+    thr = p.ransac_px / max(K[0, 0], K[1, 1])
+    for i, f in enumerate(frames):
+        fe_pts_before = fe._pts.copy()
+        r = fe.update(f, p)
+        if i == 0 or r.n_features == 0:
+            continue
+        keep, new = fe._detector.top_up(eqs[i - 1], fe_pts_before, p.fast_threshold)
+        p0 = np.concatenate([fe_pts_before[keep], new]).astype(np.float32)
+        t = time.perf_counter()
+        m1, st, _ = track_klt(pyrs[i - 1], pyrs[i], p0, None, p.patch_size, lvl)
+        t_mk += time.perf_counter() - t
+        t = time.perf_counter()
+        c1, cst, _ = cv2.calcOpticalFlowPyrLK(eqs[i - 1], eqs[i], p0, p0.copy(),
+                                              winSize=(p.patch_size,) * 2, maxLevel=cfg.pyr_levels,
+                                              criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        t_ck += time.perf_counter() - t
+        both = st & (cst.ravel() > 0)
+        agree += int((np.linalg.norm(m1[both] - c1.reshape(-1, 2)[both], axis=1) < 0.05).sum())
+        total += int(both.sum())
+        n0 = ((p0 - K[:2, 2]) / np.diag(K)[:2]).astype(np.float32)
+        n1 = ((m1 - K[:2, 2]) / np.diag(K)[:2]).astype(np.float32)
+        if len(p0) >= cfg.ransac_min_points:
+            t = time.perf_counter()
+            ransac_fundamental(n0, n1, thr, cfg.ransac_confidence)
+            t_mr += time.perf_counter() - t
+            t = time.perf_counter()
+            cv2.findFundamentalMat(n0, n1, cv2.FM_RANSAC, thr, cfg.ransac_confidence)
+            t_cr += time.perf_counter() - t
+    return t_mk, t_ck, t_mr, t_cr, agree / max(total, 1)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=40)
+    ap.add_argument("--size", type=int, default=640)
+    ap.add_argument("--repeats", type=int, default=5,
+                    help="passes of each frontend; per frame the fastest pass counts")
+    ap.add_argument("--fast-threshold", type=int, default=20)
+    ap.add_argument("--patch-size", type=int, default=15)
+    ap.add_argument("--ransac-px", type=float, default=2.0)
+    ap.add_argument("--num-pts", type=int, default=200)
+    ap.add_argument("--cv-threads", type=int, default=1,
+                    help="cv2.setNumThreads for both (our kernels are single-threaded); 0 = OpenCV default")
+    args = ap.parse_args()
+    if args.cv_threads > 0:
+        cv2.setNumThreads(args.cv_threads)
+    frames = make_frames(args.frames, args.size)
+    K = np.array([[args.size / 2, 0, (args.size - 1) / 2], [0, args.size / 2, (args.size - 1) / 2], [0, 0, 1]])
+    cfg = FrontendConfig(num_pts=args.num_pts)
+    p = FrontendParams(args.fast_threshold, args.patch_size, args.ransac_px)
+
+    run_ours(frames[:3], cfg, K, p)  # numba compile / cache load
+    run_cv(frames[:3], cfg, K, p)
+    # Cores are shared: per frame and section keep the fastest of the repeats, then the median
+    # over frames (robust to the process being descheduled).
+    ours_runs, cv_runs = [], []
+    for _ in range(args.repeats):
+        rows, best_stats, _ = run_ours(frames, cfg, K, p)
+        ours_runs.append(rows)
+        rows_cv, best_ncv = run_cv(frames, cfg, K, p)
+        cv_runs.append(rows_cv)
+
+    def robust(runs):
+        return {k: float(np.median([min(run[i][k] for run in runs) for i in range(1, len(frames))]))
+                for k in SECTIONS + ("cpu",)}
+
+    best_ours, best_cv = robust(ours_runs), robust(cv_runs)
+
+    tracemalloc.start()
+    run_ours(frames, cfg, K, p)
+    peak_ours = tracemalloc.get_traced_memory()[1]
+    tracemalloc.reset_peak()
+    run_cv(frames, cfg, K, p)
+    peak_cv = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+
+    t_mk, t_ck, t_mr, t_cr, agree = same_input_kernels(frames, cfg, K, p, args.size)
+    st = np.array(best_stats[1:], float)
+    print(f"frames {args.frames} x {args.size}^2, params {p}, cv2 threads {cv2.getNumThreads()}")
+    print(f"mean per tracked frame: n_features {st[:, 0].mean():.0f}, n_tracked {st[:, 1].mean():.0f} "
+          f"(OpenCV-only: {np.mean(best_ncv[1:]):.0f}), n_klt {st[:, 2].mean():.0f} "
+          f"({st[:, 2].sum() / st[:, 0].sum():.1f} per point), n_ransac {st[:, 3].mean():.1f}, "
+          f"N_ransac {st[:, 4].mean():.0f}")
+    print(f"{'section':10s} {'ours ms':>9s} {'opencv ms':>10s}")
+    for k in SECTIONS:
+        print(f"{k:10s} {best_ours[k] * 1e3:9.3f} {best_cv[k] * 1e3:10.3f}")
+    print(f"{'cpu':10s} {best_ours['cpu'] * 1e3:9.3f} {best_cv['cpu'] * 1e3:10.3f}   (process CPU time per update)")
+    print(f"RATIO per-frame CPU time (median) ours / OpenCV-only: {best_ours['cpu'] / best_cv['cpu']:.2f}  "
+          f"(goal <= 1.5); wall-clock total: {best_ours['total'] / best_cv['total']:.2f}")
+    print(f"same inputs: KLT ours/cv2 {t_mk / t_ck:.2f} (ours includes no pyramid; cv2 builds both), "
+          f"RANSAC ours/cv2 {t_mr / max(t_cr, 1e-12):.2f}; KLT positions within 0.05 px: {agree * 100:.1f} %")
+    print(f"peak traced memory: ours {peak_ours / 2**20:.1f} MiB, OpenCV-only {peak_cv / 2**20:.1f} MiB; "
+          f"process max RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
+
+
+if __name__ == "__main__":
+    main()
