@@ -18,7 +18,7 @@ Written by hand because ``cv2.findFundamentalMat`` does not report how many iter
 An iteration is one pass of the sampling loop, degenerate samples included; ``n_iter`` is the
 number of passes executed. Given the same inputs and seed the result is bit-identical; the
 inlier masks agree with OpenCV's except for the rare sample whose 7-point solution differs in
-the last bits (SVD from LAPACK instead of OpenCV's Jacobi).
+the last bits (the null space comes from Gauss-Jordan elimination instead of OpenCV's SVD).
 OpenCV switches to LMedS below 15 points; this kernel always runs RANSAC.
 """
 
@@ -122,6 +122,69 @@ def _solve_cubic(c0, c1, c2, c3, roots):
 
 
 @njit(cache=True, nogil=True)
+def _null_space_7x9(a, f1, f2):
+    """Basis (f1, f2) of the null space of a (7, 9) matrix by Gauss-Jordan with full pivoting.
+
+    Cheaper than OpenCV's SVD; any basis of the same 2-D space spans the same pencil of
+    fundamental matrices, so the 7-point solutions are the same. False if rank < 7.
+    """
+    cols = np.arange(9)
+    for r in range(7):
+        best = 0.0
+        pr = r
+        pc = r
+        for i in range(r, 7):
+            for j in range(r, 9):
+                v = abs(a[i, j])
+                if v > best:
+                    best = v
+                    pr = i
+                    pc = j
+        if best < 1e-12:
+            return False
+        if pr != r:
+            for j in range(9):
+                t = a[r, j]
+                a[r, j] = a[pr, j]
+                a[pr, j] = t
+        if pc != r:
+            for i in range(7):
+                t = a[i, r]
+                a[i, r] = a[i, pc]
+                a[i, pc] = t
+            t = cols[r]
+            cols[r] = cols[pc]
+            cols[pc] = t
+        inv = 1.0 / a[r, r]
+        for j in range(r, 9):
+            a[r, j] *= inv
+        for i in range(7):
+            if i != r and a[i, r] != 0.0:
+                m = a[i, r]
+                for j in range(r, 9):
+                    a[i, j] -= m * a[r, j]
+    # a = [I | B] in permuted columns; null vectors: x_free = e_k, x_pivot = -B[:, k]
+    n1 = 0.0
+    n2 = 0.0
+    for i in range(7):
+        f1[cols[i]] = -a[i, 7]
+        f2[cols[i]] = -a[i, 8]
+    f1[cols[7]] = 1.0
+    f1[cols[8]] = 0.0
+    f2[cols[7]] = 0.0
+    f2[cols[8]] = 1.0
+    for i in range(9):
+        n1 += f1[i] * f1[i]
+        n2 += f2[i] * f2[i]
+    n1 = 1.0 / np.sqrt(n1)
+    n2 = 1.0 / np.sqrt(n2)
+    for i in range(9):
+        f1[i] *= n1
+        f2[i] *= n2
+    return True
+
+
+@njit(cache=True, nogil=True)
 def _seven_point(m1, m2, idx, out):
     """Normalised 7-point algorithm on m1[idx], m2[idx]; writes up to 3 F (row-major) to out."""
     c1x = 0.0
@@ -163,9 +226,10 @@ def _seven_point(m1, m2, idx, out):
         a[i, 6] = x0
         a[i, 7] = y0
         a[i, 8] = 1.0
-    _, _, vt = np.linalg.svd(a, full_matrices=True)
-    f1 = vt[7].copy()
-    f2 = vt[8].copy()
+    f1 = np.empty(9)
+    f2 = np.empty(9)
+    if not _null_space_7x9(a, f1, f2):
+        return 0
     for i in range(9):
         f1[i] -= f2[i]
     t0 = f2[4] * f2[8] - f2[5] * f2[7]
