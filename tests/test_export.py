@@ -134,3 +134,70 @@ def test_action_to_params_matches_params_module_at_bin_edges():
     fast, patch, ransac = ActionToParams()(torch.from_numpy(acts))
     got = np.stack([fast.numpy(), patch.numpy(), ransac.numpy()], axis=1)
     np.testing.assert_array_equal(got, params_batch(acts))
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    """A tiny real run of `vo_rl.train` on a fixture store."""
+    import yaml
+
+    from conftest import make_fixture_store
+    from vo_rl.encoder import save_encoder
+    from vo_rl.train import load_train_config, train
+
+    root = tmp_path_factory.mktemp("export_run")
+    store = make_fixture_store(root, trajectories=1, frames=8, size=H)
+    torch.manual_seed(0)
+    save_encoder(ImageEncoder(), root / "encoder")
+    cfg = {"train": {"total_steps": 32, "n_envs": 1, "vec_env": "dummy", "device": "cpu",
+                     "checkpoint_every": 32, "encoder": str(root / "encoder"),
+                     "ppo": {"n_steps": 16, "batch_size": 8, "n_epochs": 1, "net_pi": [16],
+                             "net_vf": [16]}}}
+    (root / "train.yaml").write_text(yaml.safe_dump(cfg))
+    out = root / "runs" / "tiny"
+    train([store], load_train_config(root / "train.yaml"), out, progress=False)
+    return out
+
+
+def test_export_run_cli_matches_the_evaluated_policy(run_dir, tmp_path):
+    """`vo-rl export` output equals what evaluation runs: actor(obs) with the env's layout."""
+    import subprocess
+    import sys
+
+    from vo_rl.env import OBS_DIM, SLICE_EMBED
+    from vo_rl.evaluate import PolicyController
+
+    for fmt in ("onnx", "torchscript"):
+        proc = subprocess.run([sys.executable, "-m", "vo_rl.cli", "export", str(run_dir), "--format", fmt,
+                               "--out", str(tmp_path / fmt)], capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        assert "parameters equal" in proc.stdout
+    spec = json.loads((tmp_path / "onnx" / "policy_spec.json").read_text())
+    assert spec["parity"]["same_params"] and spec["parity"]["max_abs_action_diff"] < 1e-5
+    assert spec["inputs"][1]["shape"] == [1, OBS_DIM - 128]
+    assert spec["inputs"][1]["entries"][0].startswith("tracked_prev_step")
+    ctrl = PolicyController(run_dir)
+    ts = load_torchscript(tmp_path / "torchscript" / "policy.pt")
+    rng = np.random.default_rng(3)
+    for frame in fixture_frames(3):
+        state = rng.uniform(-1, 1, OBS_DIM - 128).astype(np.float32)
+        obs = np.empty(OBS_DIM, np.float32)
+        obs[SLICE_EMBED] = ctrl.embed(frame)
+        obs[SLICE_EMBED.stop:] = state
+        expected = ctrl({"obs": obs})
+        for got in (run_onnx(tmp_path / "onnx" / "policy.onnx", frame[None, None], state[None]),
+                    [t.numpy() for t in ts(torch.from_numpy(frame[None, None]), torch.from_numpy(state[None]))]):
+            assert (int(got[1][0]), int(got[2][0]), float(got[3][0])) == (
+                expected.fast_threshold, expected.patch_size, expected.ransac_px)
+
+
+def test_export_errors_are_user_errors(tmp_path):
+    from vo_data.errors import UserError
+    from vo_rl.export import export_run
+
+    with pytest.raises(UserError, match="no such run directory"):
+        export_run(tmp_path / "missing", "onnx")
+    with pytest.raises(UserError, match="--format"):
+        export_run(tmp_path, "tflite")
+    with pytest.raises(UserError, match="no trained model"):
+        export_run(tmp_path, "onnx")

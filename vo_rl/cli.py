@@ -90,6 +90,7 @@ def track(
     title = (f"{trajectory} [{res.source}] {res.rate_hz:g} Hz, s = {s:g}: FAST {params.fast_threshold}, "
              f"patch {params.patch_size} px, RANSAC {params.ransac_px:g} px")
     Console().print(summary_table(res.summary, title))
+    sys.stdout.flush()
     for path, what in ((json_out, "records"), (plot_out, "figure")):
         if path is not None:
             err.print(f"{what}: {path}")
@@ -108,15 +109,20 @@ def calibrate_runtime(
                                 help="Slowdown from this machine to the target hardware, saved "
                                      "with the fit (the paper's 10 is Ryzen 9 9950X3D -> Jetson TX2)."),
     preset: str = typer.Option(None, "--preset", help="Frontend preset YAML (default: OpenVINS defaults)."),
+    clock: str = typer.Option("cpu", "--clock",
+                              help="Time to fit: cpu (process CPU time of each update, robust on a "
+                                   "busy machine) or wall (the frontend's measured wall time)."),
 ) -> None:
     """Fit the paper's runtime model (Table II) to frontend timings measured on this machine."""
     from rich.console import Console
 
-    from vo_rl.calibrate import CalibrationConfig, calibrate_runtime as run, report_tables
+    from vo_data.config import check_choice
+    from vo_rl.calibrate import CalibrationConfig, Clock, calibrate_runtime as run, report_tables
     from vo_rl.frontend.config import FrontendConfig, load_frontend_preset
 
     fcfg = load_frontend_preset(preset)[0] if preset is not None else FrontendConfig()
-    cfg = CalibrationConfig(frames=frames, settings=settings, seed=seed, beta0=beta0)
+    check_choice("--clock", clock, [c.value for c in Clock])
+    cfg = CalibrationConfig(frames=frames, settings=settings, seed=seed, beta0=beta0, clock=Clock(clock))
     cal = run(store, fcfg, cfg, out=out)
     con = Console()
     for t in report_tables(cal):
@@ -125,10 +131,194 @@ def calibrate_runtime(
               "else runs)")
 
 
+@app.command("pretrain-encoder")
+def pretrain_encoder(
+    stores: list[str] = typer.Argument(..., help="Store(s) with regime streams (`vo-data augment`)."),
+    out: str = typer.Option(..., "--out", help="New directory for encoder.pt + encoder.json."),
+    steps: int = typer.Option(None, "--steps", min=1, help="Bandit rounds = SAC steps (default: config)."),
+    seed: int = typer.Option(None, "--seed", min=0, help="Seed of stream, FAST draws and torch (default: config)."),
+    config: str = typer.Option("configs/train.yaml", "--config",
+                               help="YAML with a `pretrain:` section (splits default to `train.splits`)."),
+    device: str = typer.Option(None, "--device", help="torch device: auto, cpu, cuda (default: config)."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Pretrain the image encoder on the surrogate contextual bandit with SAC, then freeze and save it.
+
+    Context = frame + a sampled FAST threshold, action = KLT patch size, reward = minus the mean
+    feature drift against ground-truth flow (gamma 0, one step per frame pair).
+    """
+    from vo_rl.bandit import load_pretrain_config, pretrain_encoder as run
+
+    cfg = load_pretrain_config(config, {"steps": steps, "seed": seed, "device": device})
+    enc_id = run(stores, cfg, out, progress=not quiet)
+    print(f"{out}: encoder {enc_id} ({cfg.steps} bandit rounds, seed {cfg.seed})")
+
+
+@app.command()
+def embed(
+    store: str = typer.Argument(..., help="Store with regime streams (opened for writing)."),
+    encoder: str = typer.Option(..., "--encoder", help="Encoder directory (`vo-rl pretrain-encoder --out`)."),
+    regime: list[str] = typer.Option(None, "--regime",
+                                     help="Regime stream(s) to embed (default: nominal, blur, blur_noise)."),
+    force: bool = typer.Option(False, "--force", help="Recompute complete caches too."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Cache the frozen encoder's embedding of every frame and regime at embed/<encoder id>/<regime>."""
+    from vo_data.config import check_choice
+    from vo_data.regimes import Regime
+    from vo_rl.embed import embed_store
+
+    for r in regime or []:
+        check_choice("--regime", r, [m.value for m in Regime])
+    regimes = tuple(Regime(r) for r in regime) if regime else tuple(Regime)
+    report = embed_store(store, encoder, regimes, force=force, show_progress=not quiet)
+    print(f"{store}: encoder {report.encoder_id}: {len(report.written)} streams embedded "
+          f"({report.frames} frames), {len(report.skipped)} already cached, "
+          f"{len(report.missing)} missing (no regime stream)")
+
+
+@app.command()
+def train(
+    data: list[str] = typer.Option(..., "--data", help="Store(s) with the split's trajectories "
+                                   "(repeat for several stores, e.g. 10/20/40 Hz)."),
+    config: str = typer.Option("configs/train.yaml", "--config", help="Training YAML (see configs/train.yaml)."),
+    out: str = typer.Option(..., "--out", help="Run directory, e.g. runs/NAME (layout: vo_rl/train.py)."),
+    section: str = typer.Option("train", "--section",
+                                help="Config section: `train`, or an override section such as `demo`."),
+    total_steps: int = typer.Option(None, "--total-steps", min=1, help="Transitions to train for."),
+    n_envs: int = typer.Option(None, "--n-envs", min=1, help="Parallel environments."),
+    seed: int = typer.Option(None, "--seed", min=0, help="Seed of torch, action noise and env streams."),
+    device: str = typer.Option(None, "--device", help="torch device: auto, cpu, cuda, cuda:N."),
+    encoder: str = typer.Option(None, "--encoder", help="Frozen encoder directory (overrides `encoder:`)."),
+    dummy_vec_env: bool = typer.Option(False, "--dummy-vec-env",
+                                       help="Run all envs in this process (DummyVecEnv) instead of spawned workers."),
+    resume: bool = typer.Option(False, "--resume", help="Continue from the newest checkpoint in --out."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Train the adaptive-frontend policy with PPO (privileged critic), checkpoints and tensorboard logs."""
+    from vo_rl.train import load_train_config, train as run
+
+    overrides = {"total_steps": total_steps, "n_envs": n_envs, "seed": seed, "device": device,
+                 "encoder": encoder, "vec_env": "dummy" if dummy_vec_env else None}
+    cfg = load_train_config(config, section, overrides)
+    run_dir = run(data, cfg, out, resume=resume, argv=sys.argv, progress=not quiet)
+    print(f"{run_dir}: model.zip ({cfg.total_steps} transitions)")
+
+
+@app.command()
+def pso(
+    data: list[str] = typer.Option(..., "--data", help="Store(s) with the split's trajectories "
+                                   "(repeat for several stores, e.g. 10/20/40 Hz)."),
+    out: str = typer.Option(..., "--out", help="Result YAML (parameters, reward, budget, seed, data, split)."),
+    split: str = typer.Option("train", "--split", help="Split optimised on: train (the paper) or test."),
+    config: str = typer.Option("configs/train.yaml", "--config",
+                               help="Training YAML: splits and env settings (reward, runtime model, schedule)."),
+    section: str = typer.Option("train", "--section", help="Config section (e.g. `demo`)."),
+    budget: int = typer.Option(120, "--budget", min=2, help="Objective evaluations (each plays the whole split)."),
+    particles: int = typer.Option(12, "--particles", min=2, help="Swarm size (evaluations per generation)."),
+    workers: int = typer.Option(2, "--workers", min=1, help="Processes evaluating a generation in parallel."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Seed of the swarm and of the regime schedule."),
+    s: float = typer.Option(None, "--s", help="Constraint multiplier (default: the config's env.reward.s)."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Particle swarm optimisation of ONE static (FAST, patch, RANSAC) over the RL reward on a split."""
+    from vo_rl.baselines import PSOConfig, optimise_static
+
+    cfg = PSOConfig(budget=budget, particles=particles, seed=seed, workers=workers)
+    res = optimise_static(data, config, section, split, s, cfg, out, progress=not quiet)
+    p = res["params"]
+    print(f"{out}: fast_threshold {p['fast_threshold']}, patch_size {p['patch_size']}, ransac_px "
+          f"{p['ransac_px']:.4f}; mean reward {res['reward']:.4f} (initial swarm best "
+          f"{res['initial_swarm']['best_reward']:.4f}) over {res['n_frames']} {split} frames at s = "
+          f"{res['s']:g}, {res['evaluations_unique']} distinct of {res['budget']} evaluations")
+
+
+@app.command()
+def evaluate(
+    data: list[str] = typer.Option(..., "--data", help="Store(s) with the split (repeat for 10/20/40 Hz stores)."),
+    policy: list[str] = typer.Option(..., "--policy", help="A method (repeat): runs/NAME (RL; runs/NAME_seedN "
+                                     "group into NAME), pso.yaml, static:openvins|euroc|tum_vi|uzhfpv_*|"
+                                     "FAST,PATCH,RANSAC; LABEL=SPEC names the row."),
+    out: str = typer.Option("results", "--out", help="Output directory (tables, records/, plots/)."),
+    split: str = typer.Option("test", "--split", help="Split to evaluate on."),
+    rates: list[float] = typer.Option([10.0, 20.0, 40.0], "--rates", help="Frame rates (Hz) to evaluate; "
+                                      "each needs trajectories of that rate in --data."),
+    s: list[float] = typer.Option([1.0, 3.0], "--s", help="Constraint multipliers to evaluate."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Seed of the regime schedule (same for every method)."),
+    config: str = typer.Option(None, "--config", help="Training YAML for splits and env settings "
+                               "(default: the first RL run's config.yaml)."),
+    section: str = typer.Option("train", "--section", help="Section of --config."),
+    workers: int = typer.Option(2, "--workers", min=1, help="Processes running (run, s, rate) jobs."),
+    bold_among: list[str] = typer.Option(None, "--bold-among", help="Mark best-of-row only among these "
+                                         "methods (the paper: RL and PSO); default: all methods."),
+    no_plots: bool = typer.Option(False, "--no-plots", help="Skip the figures."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Evaluate methods on the same frames and seeded regime schedule; write table.md/csv, records, plots.
+
+    Repeated values: `--rates 10 --rates 20` or `--rates 10 20`.
+    """
+    from vo_rl.evaluate import EvalConfig, evaluate as run
+
+    cfg = EvalConfig(data=tuple(data), policies=tuple(policy), out=out, split=split,
+                     rates_hz=tuple(rates), s=tuple(s), seed=seed, config=config or "",
+                     section=section, workers=workers, bold_among=tuple(bold_among or ()),
+                     plots=not no_plots)
+    res = run(cfg, progress=not quiet, warn=lambda m: print(f"vo-rl: {m}", file=sys.stderr))
+    print(res.paths["table.md"].read_text(), end="")
+    print(f"{out}: table.md, table.csv, records/, plots/")
+
+
+@app.command()
+def export(
+    run_dir: str = typer.Argument(..., help="Run directory written by `vo-rl train`."),
+    format: str = typer.Option("onnx", "--format", help="onnx (onnxruntime) or torchscript (torch.jit.load)."),
+    out: str = typer.Option(None, "--out", help="Output directory (default: RUN_DIR/export)."),
+    image_dtype: str = typer.Option("uint8", "--image-dtype", help="Image input: uint8 (divided by 255 in "
+                                    "the graph) or float32 (already in [0, 1])."),
+    height: int = typer.Option(None, "--height", min=8, help="Example image height (default: training frames)."),
+    width: int = typer.Option(None, "--width", min=8, help="Example image width (default: training frames)."),
+) -> None:
+    """Export the deterministic policy (encoder + actor + action->parameters) with a JSON spec."""
+    from vo_rl.export import export_run
+
+    res = export_run(run_dir, format, out, image_dtype=image_dtype, height=height, width=width)
+    print(f"{res['model']} + {res['spec'].name}: max |action - torch| = {res['max_abs_diff']:.2e}, "
+          f"parameters {'equal' if res['same_params'] else 'DIFFER'}")
+    if not res["same_params"]:
+        raise typer.Exit(1)
+
+
+#: Options of a command that take several values after one flag (`--rates 10 20 40`).
+MULTI_VALUE_OPTIONS = {"evaluate": ("--rates", "--s", "--bold-among")}
+
+
+def expand_multi_value(argv: list[str]) -> list[str]:
+    """Rewrite `--rates 10 20` as `--rates 10 --rates 20` for the options in MULTI_VALUE_OPTIONS.
+
+    Click options take one value per flag; the paper-style `--rates 10 20 40 --s 1 3` is turned
+    into repeated flags before typer parses it. Values end at the next token starting with `-`.
+    """
+    if not argv or argv[0] not in MULTI_VALUE_OPTIONS:
+        return list(argv)
+    names = MULTI_VALUE_OPTIONS[argv[0]]
+    out: list[str] = [argv[0]]
+    current = None
+    for tok in argv[1:]:
+        if tok.startswith("-"):
+            current = tok if tok in names else None
+            out.append(tok)
+        elif current is not None and out[-1] != current:
+            out += [current, tok]
+        else:
+            out.append(tok)
+    return out
+
+
 def main() -> None:
     """Console entry point: user mistakes become one line on stderr and exit code 2."""
     try:
-        app()
+        app(args=expand_multi_value(sys.argv[1:]))
     except UserError as e:
         print(f"vo-rl: error: {e}", file=sys.stderr)
         sys.exit(e.exit_code)

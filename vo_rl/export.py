@@ -258,3 +258,103 @@ def params_batch(actions: Sequence[Sequence[float]]) -> np.ndarray:
         p = P.params_from_action(np.asarray(a, dtype=np.float64))
         out.append([p.fast_threshold, p.patch_size, p.ransac_px])
     return np.asarray(out, dtype=np.float64)
+
+
+# --------------------------------------------------------------------------------------------
+# From a run directory of `vo-rl train`
+# --------------------------------------------------------------------------------------------
+
+def layout_from_env_json(env_json: dict[str, Any]) -> ObsLayout:
+    """The observation layout recorded in a run's ``env.json``, with entry names."""
+    lay = env_json["obs_layout"]
+    e0, e1 = lay["embedding"]
+    names = [""] * int(env_json["obs_dim"])
+    for i in range(e0, e1):
+        names[i] = f"embedding[{i - e0}]"
+    c0, c1 = lay["counts"]
+    for j, i in enumerate(range(c0, c1)):
+        names[i] = ("tracked_prev_step / num_pts" if j == 0 else f"tracked_prev_step_minus_{j} / num_pts")
+    p0, _ = lay["last_action"]
+    for j, what in enumerate(("fast_threshold", "patch_size", "ransac_px")):
+        names[p0 + j] = f"last_action_{what} (bin centre in (-1, 1); 0 after a reset)"
+    names[lay["new_sequence"]] = "new_sequence (1 on a trajectory's first frame)"
+    names[lay["first_step"]] = "first_step (1 on the first step after a frontend reset)"
+    names = [n or f"obs[{i}]" for i, n in enumerate(names)]
+    return ObsLayout(obs_dim=int(env_json["obs_dim"]), embed_offset=int(e0), embed_dim=int(e1 - e0),
+                     names=tuple(names))
+
+
+def load_deployable(run_dir: str | Path, image_dtype: str = "uint8"):
+    """(DeployablePolicy, ObsLayout, env.json) of a run directory, on the CPU in eval mode."""
+    from vo_rl.encoder import load_encoder
+    from vo_rl.policy import DeterministicActor
+    from vo_rl.train import load_run
+
+    run = Path(run_dir)
+    model, env_json = load_run(run, device="cpu")
+    encoder, enc_id = load_encoder(run / env_json.get("encoder_dir", "encoder"))
+    layout = layout_from_env_json(env_json)
+    deploy = DeployablePolicy(encoder, DeterministicActor(model.policy), layout, image_dtype).eval()
+    for p in deploy.parameters():
+        p.requires_grad_(False)  # inference only: traced outputs carry no autograd graph
+    return deploy, layout, env_json
+
+
+def _image_size(run: Path, height: int | None, width: int | None) -> tuple[int, int]:
+    if height and width:
+        return int(height), int(width)
+    split = run / "split.json"
+    if split.is_file():
+        refs = json.loads(split.read_text())
+        if refs:
+            return int(height or refs[0]["height"]), int(width or refs[0]["width"])
+    return int(height or 640), int(width or 640)
+
+
+def export_run(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None, *,
+               image_dtype: str = "uint8", height: int | None = None,
+               width: int | None = None) -> dict[str, Any]:
+    """``vo-rl export``: write a run's deployable policy and its spec, then check parity.
+
+    Args:
+        run_dir: a directory written by ``vo-rl train``.
+        fmt: "onnx" or "torchscript".
+        out_dir: output directory (default ``RUN_DIR/export``).
+        image_dtype: "uint8" (divided by 255 in the graph) or "float32" (already in [0, 1]).
+        height, width: example image size (default: the run's training frames); the ONNX graph
+            accepts any size.
+
+    Returns:
+        ``{"model", "spec"}`` paths and ``max_abs_diff``: the largest action difference between
+        the exported model and torch on fixed random inputs (also recorded in the spec).
+    """
+    check_format(fmt)
+    if image_dtype not in IMAGE_DTYPES:
+        raise UserError(f"--image-dtype {image_dtype!r} is not allowed; expected one of {list(IMAGE_DTYPES)}")
+    run = Path(run_dir)
+    if not run.is_dir():
+        raise UserError(f"{run}: no such run directory; expected one written by `vo-rl train`")
+    deploy, layout, env_json = load_deployable(run, image_dtype)
+    h, w = _image_size(run, height, width)
+    out = Path(out_dir) if out_dir else run / "export"
+    env_cfg = env_json.get("env", {})
+    extra = {"run": str(run.resolve()), "encoder_id": env_json.get("encoder_id"),
+             "trained_s": (env_cfg.get("reward") or {}).get("s"),
+             "updates_per_step": env_cfg.get("updates_per_step"),
+             "count_scale": env_json.get("count_scale")}
+    paths = export_policy(deploy, layout, fmt, out, h, w, image_dtype, extra)
+    image, state = example_inputs(layout, h, w, image_dtype, seed=1)
+    with torch.no_grad():
+        ref = deploy(image, state)
+    if fmt == "onnx":
+        got = run_onnx(paths["model"], image.numpy(), state.numpy())
+    else:
+        with torch.no_grad():
+            got = [t.numpy() for t in load_torchscript(paths["model"])(image, state)]
+    diff = float(np.abs(got[0] - ref[0].numpy()).max())
+    same_params = all(np.array_equal(g, r.numpy()) for g, r in zip(got[1:], ref[1:]))
+    data = json.loads(paths["spec"].read_text())
+    data["parity"] = {"max_abs_action_diff": diff, "same_params": bool(same_params)}
+    write_spec(paths["spec"], data)
+    return {"model": paths["model"], "spec": paths["spec"], "max_abs_diff": diff,
+            "same_params": same_params}
