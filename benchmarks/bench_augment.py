@@ -33,6 +33,19 @@ def _timed(fn, repeats: int) -> float:
     return 1e3 * statistics.median(times)
 
 
+def _interleaved(fns, repeats: int) -> list[float]:
+    """Median wall times (ms) of several functions timed in alternation (drift hits all alike)."""
+    for fn in fns:
+        fn()
+    times: list[list[float]] = [[] for _ in fns]
+    for _ in range(repeats):
+        for k, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            fn()
+            times[k].append(time.perf_counter() - t0)
+    return [1e3 * statistics.median(t) for t in times]
+
+
 def _scene(size: int, flow_px: float, seed: int = 0):
     """A textured RGB frame and forward-motion-like flows (radial, growing to ``flow_px`` at the corners)."""
     rng = np.random.default_rng(seed)
@@ -69,26 +82,24 @@ def main() -> None:
           f"cv2 threads {cv2.getNumThreads()} (timings are noisy on shared cores)")
 
     tracemalloc.start()
-    results = {}
-    for name, img in (("grey", grey), ("rgb", rgb)):
-        linear = to_linear(img, 2.2)
-        sample_map = (np.stack(np.meshgrid(np.arange(args.size, dtype=np.float32),
-                                           np.arange(args.size, dtype=np.float32)), -1)
-                      + 0.3 * motion).astype(np.float32)
-        dst = np.empty_like(linear)
+    for interp_name, interp in (("linear", cv2.INTER_LINEAR), ("cubic", cv2.INTER_CUBIC)):
+        for name, img in (("grey", grey), ("rgb", rgb)):
+            linear = to_linear(img, 2.2)
+            sample_map = (np.stack(np.meshgrid(np.arange(args.size, dtype=np.float32),
+                                               np.arange(args.size, dtype=np.float32)), -1)
+                          + 0.3 * motion).astype(np.float32)
+            dst = np.empty_like(linear)
 
-        def floor() -> None:
-            for _ in range(n):
-                cv2.remap(linear, sample_map, None, cv2.INTER_LINEAR, dst=dst,
-                          borderMode=cv2.BORDER_REPLICATE)
+            def floor() -> None:
+                for _ in range(n):
+                    cv2.remap(linear, sample_map, None, interp, dst=dst, borderMode=cv2.BORDER_REPLICATE)
 
-        t_floor = _timed(floor, args.repeats)
-        t_core = _timed(lambda: motion_blur_linear(linear, motion), args.repeats)
-        t_full = _timed(lambda: motion_blur(img, motion), args.repeats)
-        results[name] = (t_floor, t_core, t_full)
-        print(f"blur {name:4s}: {t_full:7.2f} ms/frame (linear core {t_core:6.2f} ms) | floor "
-              f"{n} x cv2.remap {t_floor:6.2f} ms | ratio core/floor {t_core / t_floor:4.2f}x, "
-              f"full/floor {t_full / t_floor:4.2f}x (goal <= 1.5x)")
+            t_floor, t_core, t_full = _interleaved(
+                [floor, lambda: motion_blur_linear(linear, motion, interpolation=interp),
+                 lambda: motion_blur(img, motion, interpolation=interp)], args.repeats)
+            print(f"blur {interp_name:6s} {name:4s}: {t_full:7.2f} ms/frame (linear-light core "
+                  f"{t_core:6.2f}) | floor {n} x cv2.remap {t_floor:6.2f} ms | core/floor "
+                  f"{t_core / t_floor:4.2f}x, with gamma {t_full / t_floor:4.2f}x (goal <= 1.5x)")
     t_motion = _timed(lambda: exposure_motion(flow_prev, flow_next, None, None, exposure_s,
                                               args.rate_hz), args.repeats)
     one_remap = _timed(lambda: cv2.remap(flow_next, motion + 0, None, cv2.INTER_LINEAR), args.repeats)

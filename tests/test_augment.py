@@ -67,7 +67,8 @@ def _streams(url: str) -> dict[str, dict[str, np.ndarray]]:
 
 def test_streams_are_frame_aligned_with_rgb(tmp_path):
     url = make_store(tmp_path / "s.zarr")
-    report = augment(url, AugmentConfig(), show_progress=False)
+    # bilinear taps: the reference below integrates the linear interpolant of the frame
+    report = augment(url, AugmentConfig(interpolation="linear"), show_progress=False)
     assert [o.status for o in report.outcomes] == ["augmented"]
     root = store.open_store(url)
     g = root["Env/Data_easy/P000"]
@@ -106,6 +107,7 @@ def test_streams_are_frame_aligned_with_rgb(tmp_path):
     residual = s["blur_noise"].astype(np.float64) - s["blur"]
     assert 0.5 < residual.std() < 5 and abs(residual.mean()) < 0.5
     assert g["images/blur"].attrs["exposure_s"] == pytest.approx(0.0125)
+    assert g["images/blur"].attrs["interpolation"] == "linear"
     assert g["images/blur_noise"].attrs["noise_sigma"] == pytest.approx(0.0125)
     assert [st["name"] for st in g.attrs["stages"]][-1] == "augment"
 
@@ -181,6 +183,23 @@ def test_interrupted_run_is_redone_with_the_same_bytes(tmp_path, monkeypatch):
         assert np.array_equal(a["Env/Data_easy/P000"][name], b["Env/Data_easy/P000"][name])
 
 
+def test_memory_is_bounded_by_a_block_not_the_trajectory(tmp_path):
+    import tracemalloc
+
+    def peak_bytes(frames: int) -> int:
+        url = make_store(tmp_path / f"m{frames}.zarr", frames=frames, h=96, w=128, chunk_frames=4)
+        tracemalloc.start()
+        augment(url, AugmentConfig(), show_progress=False)
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        return peak
+
+    peak_bytes(4)  # imports and caches
+    short, long = peak_bytes(8), peak_bytes(96)
+    whole = 96 * 96 * 128 * (3 + 8 + 1 + 3)  # rgb + flow + mask + three streams of the long one
+    assert long < 1.5 * short and long < whole / 4, (short, long)
+
+
 def _cli(*args: str, **kw) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "vo_data.cli", *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, **kw)
@@ -246,7 +265,7 @@ def test_augment_frames_uses_flows_on_both_sides():
     rgb[:, :, 20:] = 200
     flows = np.zeros((2, h, w, 2), np.float32)
     flows[0, ..., 0] = 8.0
-    cfg = AugmentConfig(regimes=(Regime.BLUR, Regime.NOMINAL), exposure_ms=100.0)
+    cfg = AugmentConfig(regimes=(Regime.BLUR, Regime.NOMINAL), exposure_ms=100.0, interpolation="linear")
     out = aug.augment_frames(rgb, flows, np.zeros((2, h, w), np.uint8), 0, range(3), 3, 10.0, "k", cfg)
 
     def ramp(frame):
@@ -258,3 +277,55 @@ def test_augment_frames_uses_flows_on_both_sides():
     assert ramp(0) == (16, 23)
     assert ramp(1) == (18, 21)
     assert ramp(2) is None and np.array_equal(out[Regime.BLUR][2], out[Regime.NOMINAL][2])
+
+
+def _sub_frame_psnr(tmp_path, exposures_ms, frames, size=96):
+    """PSNR (dB) of the blur and nominal streams against renders averaged across the exposure."""
+    from vo_data.blur import from_linear, to_linear
+    from vo_data.stages.convert import ConvertConfig, convert
+    from vo_data.synth.fixture import fixture
+    from vo_data.synth.writer import SynthConfig, write_synth
+
+    write_synth(tmp_path / "raw", SynthConfig(env="Fixture", trajectories=1, frames=max(frames) + 2,
+                                              size=size, rate_hz=RATE_HZ, seed=0), progress=False)
+    scene = fixture(0, "Fixture", 0, size)
+
+    def psnr(a, b):
+        return 10 * np.log10(255.0 ** 2 / np.mean((a.astype(np.float64) - b) ** 2))
+
+    out = {}
+    for exposure_ms in exposures_ms:
+        url = str(tmp_path / f"s{exposure_ms}.zarr")
+        convert(tmp_path / "raw", url, ConvertConfig(rate_hz=RATE_HZ), show_progress=False)
+        augment(url, AugmentConfig(regimes=(Regime.NOMINAL, Regime.BLUR), exposure_ms=exposure_ms),
+                show_progress=False)
+        g = store.open_store(url)["Fixture/Data_easy/P000"]
+        blur, nominal = np.asarray(g["images/blur"][:]), np.asarray(g["images/nominal"][:])
+        stamps = np.asarray(g["stamp_s"][:])
+        # sub-frames about 0.1 px of motion apart (the fixture moves < 1 px per ms at this size),
+        # trapezoidal weights, averaged in linear intensity per channel, then gray
+        n = int(exposure_ms / 2) + 5
+        weights = np.ones(n)
+        weights[[0, -1]] = 0.5
+        weights /= weights.sum()
+        rows = []
+        for i in frames:
+            times = stamps[i] + (np.arange(n) / (n - 1) - 0.5) * exposure_ms / 1e3
+            linear = sum(w * to_linear(scene.render_at(t)[0], 2.2) for w, t in zip(weights, times))
+            ref = cv2.cvtColor(from_linear(linear.astype(np.float32), 2.2), cv2.COLOR_RGB2GRAY)
+            rows.append((psnr(blur[i], ref), psnr(nominal[i], ref)))
+        out[exposure_ms] = np.array(rows)
+    return out
+
+
+@pytest.mark.slow
+def test_flow_blur_matches_a_sub_frame_rendered_reference(tmp_path):
+    """Fixture scene -> synth -> convert -> augment (cubic taps); the reference averages renders
+    across the exposure. At 100 ms the blur is several px and the flow-based blur must be much
+    closer to the reference than the sharp frame; at 12.5 ms (sub-pixel motion at 96 px) it must
+    not be noticeably worse. Measured values are in the README ("Augment")."""
+    psnr = _sub_frame_psnr(tmp_path, (12.5, 100.0), frames=(1, 2, 3))
+    blur, nominal = psnr[100.0][:, 0], psnr[100.0][:, 1]
+    assert blur.min() >= 40.0 and (blur - nominal).min() >= 2.0, psnr[100.0]
+    blur, nominal = psnr[12.5][:, 0], psnr[12.5][:, 1]
+    assert blur.min() >= 45.0 and (blur - nominal).min() >= -1.5, psnr[12.5]

@@ -139,7 +139,7 @@ def augment(
     from vo_data.stages.augment import AugmentConfig, augment as run_augment, parse_regimes
 
     cfg = AugmentConfig(regimes=parse_regimes(regime), exposure_ms=exposure_ms,
-                        noise_sigma=noise_sigma, gamma=gamma, seed=seed)
+                        noise_sigma=noise_sigma, gamma=gamma, seed=seed, interpolation=interpolation)
     report = run_augment(store, cfg, force=force, workers=workers, scheduler=scheduler)
     for f in report.failures:
         print(f"vo-data: error: {f.error}", file=sys.stderr)

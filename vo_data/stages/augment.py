@@ -27,6 +27,7 @@ computed from it, e.g. embeddings).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -34,7 +35,7 @@ from typing import Callable
 import numpy as np
 
 from vo_data import __version__, store
-from vo_data.config import check_range, config_to_dict
+from vo_data.config import check_choice, check_range, config_to_dict
 from vo_data.errors import UserError
 from vo_data.regimes import Regime
 
@@ -42,6 +43,8 @@ STAGE = "augment"
 #: Bump when anything changes the bytes a stream gets for the same parameters.
 AUGMENT_VERSION = 1
 GRAY_CONVERSION = "cv2.COLOR_RGB2GRAY"
+#: Tap interpolation name -> OpenCV flag (cv2.INTER_LINEAR, cv2.INTER_CUBIC).
+INTERPOLATIONS = {"linear": 1, "cubic": 2}
 
 
 def parse_regimes(value: str) -> tuple[Regime, ...]:
@@ -66,6 +69,10 @@ class AugmentConfig:
         noise_sigma: std of the additive noise on linear intensity in [0, 1] (>= 0).
         gamma: encoding gamma of the 8-bit images (> 0), for blur and noise.
         seed: noise seed (>= 0); a frame's noise depends on (seed, trajectory key, frame index).
+        interpolation: how the blur's taps sample the frame: ``cubic`` (default) or ``linear``
+            (bilinear, about 3x faster). Bilinear look-ups at fractional positions also low-pass
+            the image: on the fixture scenes (96 px, 12.5 ms) bilinear taps match a sub-frame
+            rendered reference 5 dB worse than cubic ones (README, "Augment").
     """
 
     regimes: tuple[Regime, ...] = tuple(Regime)
@@ -73,6 +80,7 @@ class AugmentConfig:
     noise_sigma: float = 0.0125
     gamma: float = 2.2
     seed: int = 0
+    interpolation: str = "cubic"
 
     def __post_init__(self) -> None:
         if not self.regimes:
@@ -85,6 +93,7 @@ class AugmentConfig:
         check_range("noise_sigma", self.noise_sigma, 0.0, None)
         check_range("gamma", self.gamma, 0.0, None, lo_open=True)
         check_range("seed", self.seed, 0, 2**63 - 1)
+        check_choice("interpolation", self.interpolation, INTERPOLATIONS)
 
     @property
     def exposure_s(self) -> float:
@@ -96,7 +105,8 @@ def stream_params(regime: Regime, config: AugmentConfig) -> dict:
     """The attrs that determine ``images/<regime>``'s bytes (compared to skip or refuse a rebuild)."""
     params: dict = {"regime": regime.value, "gray": GRAY_CONVERSION, "augment_version": AUGMENT_VERSION}
     if regime.needs_blur:
-        params.update(exposure_s=config.exposure_s, gamma=config.gamma, blur_space="linear rgb")
+        params.update(exposure_s=config.exposure_s, gamma=config.gamma, blur_space="linear rgb",
+                      interpolation=config.interpolation)
     if regime.needs_noise:
         params.update(noise_sigma=config.noise_sigma, seed=config.seed, noise_space="linear gray")
     return params
@@ -182,7 +192,8 @@ def augment_frames(rgb: np.ndarray, flows: np.ndarray, masks: np.ndarray, first_
             motion = np.zeros((h, w, 2), np.float32)
         else:
             motion = exposure_motion(f_prev, f_next, m_prev, m_next, config.exposure_s, rate_hz)
-        blurred = cv2.cvtColor(motion_blur(rgb[b], motion, config.gamma), cv2.COLOR_RGB2GRAY)
+        blurred = cv2.cvtColor(motion_blur(rgb[b], motion, config.gamma,
+                                           INTERPOLATIONS[config.interpolation]), cv2.COLOR_RGB2GRAY)
         if Regime.BLUR in out:
             out[Regime.BLUR][b] = blurred
         if Regime.BLUR_NOISE in out:
@@ -242,8 +253,7 @@ def _build(group, task: AugmentTask, todo: list[Regime], progress: Callable[[int
                         f"{t} rgb frames; expected T-1 = {t - 1}")
     rate_hz = float(group.attrs["rate_hz"])
     chunk = int(rgb_arr.chunks[0])
-    block_cfg = AugmentConfig(regimes=tuple(todo), exposure_ms=cfg.exposure_ms,
-                              noise_sigma=cfg.noise_sigma, gamma=cfg.gamma, seed=cfg.seed)
+    block_cfg = dataclasses.replace(cfg, regimes=tuple(todo))
     arrays = {r: store.add_array(group, r.array_path, (t, h, w), np.uint8, stream_params(r, cfg),
                                  chunk_frames=chunk) for r in todo}
     need_flow = any(r.needs_blur for r in todo)
