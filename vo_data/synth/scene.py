@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from vo_data.synth.textures import load_texture, sample
+from vo_data.synth.textures import pack_textures, sample
 
 N_ROOM_FACES = 6
 # Mip selection: the pixel footprint on the surface is distance/focal stretched by
@@ -113,18 +113,19 @@ def _cast_kernel(o: np.ndarray, d: np.ndarray, room_min: np.ndarray, room_max: n
     ol = np.empty(3)
     dl = np.empty(3)
     for r in range(n):
-        ox, oy, oz = o[r, 0], o[r, 1], o[r, 2]
+        ro = r if o.shape[0] > 1 else 0  # one shared origin or one per ray
+        ox, oy, oz = o[ro, 0], o[ro, 1], o[ro, 2]
         t = np.inf
         face = 0
         for a in range(3):
             da = d[r, a]
             if da > 0:
-                ta = (room_max[a] - o[r, a]) / da
+                ta = (room_max[a] - o[ro, a]) / da
                 if ta < t:
                     t = ta
                     face = 2 * a + 1
             elif da < 0:
-                ta = (room_min[a] - o[r, a]) / da
+                ta = (room_min[a] - o[ro, a]) / da
                 if ta < t:
                     t = ta
                     face = 2 * a
@@ -198,7 +199,9 @@ def cast_rays(scene: Scene, origin: np.ndarray, dirs: np.ndarray) -> Hits:
     """
     dirs = np.ascontiguousarray(dirs, dtype=np.float64)
     n = dirs.shape[0]
-    o = np.ascontiguousarray(np.broadcast_to(np.asarray(origin, dtype=np.float64), (n, 3)))
+    o = np.ascontiguousarray(np.asarray(origin, dtype=np.float64).reshape(-1, 3))
+    if o.shape[0] not in (1, n):
+        raise ValueError(f"origin must be (3,) or ({n},3), got {np.shape(origin)}")
     nb = len(scene.boxes)
     box_R = np.array([b.rotation() for b in scene.boxes]).reshape(nb, 3, 3)
     box_c = np.array([b.center for b in scene.boxes], dtype=np.float64).reshape(nb, 3)
@@ -210,21 +213,24 @@ def cast_rays(scene: Scene, origin: np.ndarray, dirs: np.ndarray) -> Hits:
     _cast_kernel(o, dirs, np.asarray(scene.room_min, dtype=np.float64),
                  np.asarray(scene.room_max, dtype=np.float64), box_R, box_c, box_half,
                  t, surface, normal, st)
-    return Hits(t, surface, o + t[:, None] * dirs, normal, st)
+    return Hits(t, surface, o + t[:, None] * dirs, normal, st)  # o broadcasts when shared
 
 
 def shade(scene: Scene, hits: Hits, footprint_m: np.ndarray) -> np.ndarray:
     """(N,3) float32 linear RGB in [0, 1] of the hit points: texture x tint x Lambertian light."""
-    n = hits.t.shape[0]
-    rgb = np.zeros((n, 3), dtype=np.float32)
-    for sid in np.unique(hits.surface):
-        sel = np.nonzero(hits.surface == sid)[0]
-        mat = scene.surface_material(int(sid))
-        tex = load_texture(mat.texture)
-        st = hits.st_m[sel]
-        s = (st[:, 0] + mat.offset_m[0]) / mat.tile_m
-        t = (st[:, 1] + mat.offset_m[1]) / mat.tile_m
-        rgb[sel] = sample(tex, s, t, footprint_m[sel] / mat.tile_m) * np.asarray(mat.tint, np.float32)
+    names = tuple(sorted({m.texture for m in scene.materials}))
+    atlas = pack_textures(names)
+    mats = scene.materials
+    mat_tex = np.array([names.index(m.texture) for m in mats], np.int64)
+    mat_tile = np.array([m.tile_m for m in mats])
+    mat_tint = np.array([m.tint for m in mats], np.float32)
+    mat_off = np.array([m.offset_m for m in mats])
+    surf_mat = np.array(list(scene.room_materials) + [b.material for b in scene.boxes for _ in range(6)],
+                        np.int64)
+    m = surf_mat[hits.surface]
+    tile = mat_tile[m]
+    rgb = sample(atlas, mat_tex[m], (hits.st_m[:, 0] + mat_off[m, 0]) / tile,
+                 (hits.st_m[:, 1] + mat_off[m, 1]) / tile, footprint_m / tile) * mat_tint[m]
     to_light = np.asarray(scene.light_pos) - hits.point
     dist = np.linalg.norm(to_light, axis=1)
     lambert = np.clip(np.einsum("ij,ij->i", hits.normal, to_light) / np.maximum(dist, 1e-9), 0.0, 1.0)

@@ -4,8 +4,8 @@ The photographs are the ones scikit-image bundles (no download). Each is turned 
 pyramid with ``cv2.pyrDown`` (a 5x5 Gaussian prefilter, then decimation), tiled with mirrored
 repeats (so tile borders are seamless) and sampled trilinearly: the mip level comes from the pixel's
 footprint on the surface, so far or oblique surfaces are low-passed before sampling instead of
-aliasing. Written by hand because OpenCV's ``remap`` has no per-pixel mip level and the scenes need
-no GPU or mesh library.
+aliasing. Written by hand (a numba kernel over an atlas of all pyramids) because OpenCV's ``remap``
+has no per-pixel mip level and the scenes need no GPU or mesh library.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from functools import lru_cache
 
 import cv2
 import numpy as np
+from numba import njit
 
 # name -> (skimage.data function, kind). "plain" textures are the photograph blurred and reduced to
 # a faint low-contrast variation: nearly textureless surfaces that starve a feature tracker.
@@ -91,58 +92,108 @@ def load_texture(name: str) -> Texture:
     return Texture(name, tuple(levels))
 
 
-def _mirror(i: np.ndarray, n: int) -> np.ndarray:
-    m = np.mod(i, 2 * n)
-    return np.where(m < n, m, 2 * n - 1 - m)
+@dataclass(frozen=True)
+class Atlas:
+    """Mip pyramids of several textures packed into one flat float32 array (for the numba sampler).
+
+    ``data[offset[k, l]:]`` holds level l of texture k, (height[k, l], width[k, l], 3) row-major.
+    """
+
+    names: tuple[str, ...]
+    data: np.ndarray
+    offset: np.ndarray
+    height: np.ndarray
+    width: np.ndarray
+    levels: np.ndarray
 
 
-def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Bilinear samples of (h,w,3) ``img`` at texel coordinates x, y (texel centres at k + 0.5)."""
-    h, w = img.shape[:2]
-    x = x - 0.5
-    y = y - 0.5
+@lru_cache(maxsize=16)
+def pack_textures(names: tuple[str, ...]) -> Atlas:
+    """The :class:`Atlas` of the named textures (cached per set of names)."""
+    texs = [load_texture(n) for n in names]
+    n_lv = max(len(t.levels) for t in texs)
+    offset = np.zeros((len(texs), n_lv), np.int64)
+    height = np.ones((len(texs), n_lv), np.int64)
+    width = np.ones((len(texs), n_lv), np.int64)
+    chunks, pos = [], 0
+    for k, tex in enumerate(texs):
+        for lv, img in enumerate(tex.levels):
+            offset[k, lv], height[k, lv], width[k, lv] = pos, img.shape[0], img.shape[1]
+            chunks.append(img.ravel())
+            pos += img.size
+    data = np.concatenate(chunks).astype(np.float32)
+    data.setflags(write=False)
+    return Atlas(tuple(names), data, offset, height, width,
+                 np.array([len(t.levels) for t in texs], np.int64))
+
+
+@njit(cache=True, inline="always")
+def _mirror(i: int, n: int) -> int:
+    m = i % (2 * n)
+    if m < 0:
+        m += 2 * n
+    return m if m < n else 2 * n - 1 - m
+
+
+@njit(cache=True)
+def _bilinear(data: np.ndarray, off: int, h: int, w: int, x: float, y: float, out: np.ndarray) -> None:
+    """Bilinear, mirror-repeated sample of one level at texel coordinates (centres at k + 0.5)."""
+    x -= 0.5
+    y -= 0.5
     x0 = np.floor(x)
     y0 = np.floor(y)
-    fx = (x - x0).astype(np.float32)[:, None]
-    fy = (y - y0).astype(np.float32)[:, None]
-    x0 = x0.astype(np.int64)
-    y0 = y0.astype(np.int64)
-    xa, xb = _mirror(x0, w), _mirror(x0 + 1, w)
-    ya, yb = _mirror(y0, h), _mirror(y0 + 1, h)
-    top = img[ya, xa] * (1 - fx) + img[ya, xb] * fx
-    bot = img[yb, xa] * (1 - fx) + img[yb, xb] * fx
-    return top * (1 - fy) + bot * fy
+    fx = x - x0
+    fy = y - y0
+    xa = _mirror(int(x0), w)
+    xb = _mirror(int(x0) + 1, w)
+    ya = _mirror(int(y0), h)
+    yb = _mirror(int(y0) + 1, h)
+    for c in range(3):
+        top = data[off + (ya * w + xa) * 3 + c] * (1 - fx) + data[off + (ya * w + xb) * 3 + c] * fx
+        bot = data[off + (yb * w + xa) * 3 + c] * (1 - fx) + data[off + (yb * w + xb) * 3 + c] * fx
+        out[c] = top * (1 - fy) + bot * fy
 
 
-def sample(tex: Texture, s: np.ndarray, t: np.ndarray, footprint: np.ndarray) -> np.ndarray:
-    """Trilinear, mirror-repeated samples of a texture.
+@njit(cache=True)
+def _sample_kernel(tex_id, s, t, footprint, data, offset, height, width, levels, out) -> None:
+    a = np.empty(3)
+    b = np.empty(3)
+    for i in range(tex_id.shape[0]):
+        k = tex_id[i]
+        w0 = width[k, 0]
+        h0 = height[k, 0]
+        level = np.log2(max(footprint[i] * w0, 1.0))
+        level = min(level, levels[k] - 1.0)
+        lo = int(np.floor(level))
+        frac = level - lo
+        _bilinear(data, offset[k, lo], height[k, lo], width[k, lo], s[i] * width[k, lo],
+                  t[i] * w0 * height[k, lo] / h0, a)
+        if frac > 0 and lo + 1 < levels[k]:
+            hi = lo + 1
+            _bilinear(data, offset[k, hi], height[k, hi], width[k, hi], s[i] * width[k, hi],
+                      t[i] * w0 * height[k, hi] / h0, b)
+            for c in range(3):
+                a[c] = a[c] * (1 - frac) + b[c] * frac
+        for c in range(3):
+            out[i, c] = a[c]
+
+
+def sample(atlas: Atlas, tex_id: np.ndarray, s: np.ndarray, t: np.ndarray,
+           footprint: np.ndarray) -> np.ndarray:
+    """Trilinear, mirror-repeated samples of the atlas's textures.
 
     Args:
-        tex: the texture.
+        atlas: the packed textures.
+        tex_id: (N,) int index into ``atlas.names`` per sample.
         s, t: (N,) float coordinates in units of the texture's width (1.0 = one tile across);
             s runs along texture columns, t along rows.
-        footprint: (N,) size of the pixel's footprint in the same units.
+        footprint: (N,) size of the pixel's footprint in the same units (picks the mip level:
+            log2 of the footprint in level-0 texels, with pyrDown sizes honoured exactly).
     Returns:
         (N,3) float32 RGB in [0, 1].
     """
-    w0 = tex.width
-    level = np.log2(np.maximum(np.asarray(footprint, dtype=np.float64) * w0, 1.0))
-    level = np.minimum(level, len(tex.levels) - 1)
-    lo = np.floor(level).astype(np.int64)
-    frac = (level - lo).astype(np.float32)
-    out = np.empty((s.shape[0], 3), dtype=np.float32)
-    h0 = tex.levels[0].shape[0]
-
-    def at_level(k: int, sel: np.ndarray) -> np.ndarray:
-        hk, wk = tex.levels[k].shape[:2]  # pyrDown rounds odd sizes up: scale by the true ratio
-        return _bilinear(tex.levels[k], s[sel] * wk, t[sel] * w0 * hk / h0)
-
-    for k in np.unique(lo):
-        sel = np.nonzero(lo == k)[0]
-        a = at_level(k, sel)
-        if k + 1 < len(tex.levels):
-            b = at_level(k + 1, sel)
-            f = frac[sel, None]
-            a = a * (1 - f) + b * f
-        out[sel] = a
-    return out
+    out = np.empty((len(tex_id), 3), dtype=np.float64)
+    _sample_kernel(np.ascontiguousarray(tex_id, np.int64), np.ascontiguousarray(s, np.float64),
+                   np.ascontiguousarray(t, np.float64), np.ascontiguousarray(footprint, np.float64),
+                   atlas.data, atlas.offset, atlas.height, atlas.width, atlas.levels, out)
+    return out.astype(np.float32)
