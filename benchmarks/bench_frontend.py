@@ -8,7 +8,8 @@ translation); the figure is the ratio of median per-frame process CPU times (bot
 by default, so CPU time is the work done and is robust to shared cores; the wall-clock ratio
 is printed too), goal <= 1.5. A second
 figure times just KLT and RANSAC of both on *identical* inputs (the points our frontend tracked
-in each frame). Peak memory: tracemalloc peak of one pass of each, and the process max RSS.
+in each frame). A third fits the paper's runtime model to the measured CPU time per update
+at random parameter settings and reports R^2 on held-out settings. Peak memory: tracemalloc peak of one pass of each, and the process max RSS.
 
     .venv/bin/python benchmarks/bench_frontend.py [--frames 40] [--size 640] [--repeats 5]
 """
@@ -127,7 +128,7 @@ def run_cv(frames, cfg, K, p):
 
 
 def same_input_kernels(frames, cfg, K, p, size):
-    """KLT and RANSAC of both on the exact points our frontend handed to them."""
+    """KLT and RANSAC of both on the exact points our frontend handed to them (CPU time)."""
     from vo_rl.frontend.klt import track_klt
     from vo_rl.frontend.pyramid import build_pyramid, levels_for_window
 
@@ -146,27 +147,58 @@ def same_input_kernels(frames, cfg, K, p, size):
             continue
         keep, new = fe._detector.top_up(eqs[i - 1], fe_pts_before, p.fast_threshold)
         p0 = np.concatenate([fe_pts_before[keep], new]).astype(np.float32)
-        t = time.perf_counter()
+        t = time.process_time()
         m1, st, _ = track_klt(pyrs[i - 1], pyrs[i], p0, None, p.patch_size, lvl)
-        t_mk += time.perf_counter() - t
-        t = time.perf_counter()
+        t_mk += time.process_time() - t
+        t = time.process_time()
         c1, cst, _ = cv2.calcOpticalFlowPyrLK(eqs[i - 1], eqs[i], p0, p0.copy(),
                                               winSize=(p.patch_size,) * 2, maxLevel=cfg.pyr_levels,
                                               criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-        t_ck += time.perf_counter() - t
+        t_ck += time.process_time() - t
         both = st & (cst.ravel() > 0)
         agree += int((np.linalg.norm(m1[both] - c1.reshape(-1, 2)[both], axis=1) < 0.05).sum())
         total += int(both.sum())
         n0 = ((p0 - K[:2, 2]) / np.diag(K)[:2]).astype(np.float32)
         n1 = ((m1 - K[:2, 2]) / np.diag(K)[:2]).astype(np.float32)
         if len(p0) >= cfg.ransac_min_points:
-            t = time.perf_counter()
+            t = time.process_time()
             ransac_fundamental(n0, n1, thr, cfg.ransac_confidence)
-            t_mr += time.perf_counter() - t
-            t = time.perf_counter()
+            t_mr += time.process_time() - t
+            t = time.process_time()
             cv2.findFundamentalMat(n0, n1, cv2.FM_RANSAC, thr, cfg.ransac_confidence)
-            t_cr += time.perf_counter() - t
+            t_cr += time.process_time() - t
     return t_mk, t_ck, t_mr, t_cr, agree / max(total, 1)
+
+
+def runtime_model_fit(frames, cfg, K, settings: int, seed: int = 0) -> str:
+    """Fit the paper's runtime model (Table II form) to CPU time per update at random settings.
+
+    Each setting (patch size, FAST and RANSAC thresholds drawn from the action space) runs a
+    fresh frontend over a random stretch of 15 frames; even settings fit, odd ones test.
+    """
+    from vo_rl import runtime_model as rm
+
+    rng = np.random.default_rng(seed)
+    rows = []
+    for k in range(settings):
+        p = FrontendParams(int(rng.integers(5, 60)), int(2 * rng.integers(1, 21) + 1),
+                           float(3 * (rng.integers(0, 100) / 99) ** 2))
+        fe = KLTFrontend(cfg, K)
+        start = int(rng.integers(0, max(len(frames) - 15, 1)))
+        for f in frames[start:start + 15]:
+            c = time.process_time()
+            r = fe.update(f, p)
+            if not r.detected_on_current:
+                rows.append((k, r.n_klt, p.patch_size, r.n_ransac, r.N_ransac,
+                             1e6 * (time.process_time() - c)))
+    a = np.array(rows, float)
+    X = rm.design_matrix(a[:, 1], a[:, 2], a[:, 3], a[:, 4])
+    train = a[:, 0] % 2 == 0
+    fit = rm.fit_runtime_model(X[train], a[train, 5])
+    pred = X[~train] @ np.array(fit.coefficients)
+    return (f"runtime model (Table II form) fitted to CPU time of {train.sum()} updates at "
+            f"{(settings + 1) // 2} settings: R^2 {fit.r2:.3f}; on {(~train).sum()} updates at "
+            f"{settings // 2} held-out settings: R^2 {rm.r_squared(a[~train, 5], pred):.3f}")
 
 
 def main() -> None:
@@ -181,6 +213,8 @@ def main() -> None:
     ap.add_argument("--num-pts", type=int, default=200)
     ap.add_argument("--cv-threads", type=int, default=1,
                     help="cv2.setNumThreads for both (our kernels are single-threaded); 0 = OpenCV default")
+    ap.add_argument("--fit-settings", type=int, default=16,
+                    help="random parameter settings for the runtime-model R^2 (0: skip)")
     args = ap.parse_args()
     if args.cv_threads > 0:
         cv2.setNumThreads(args.cv_threads)
@@ -229,6 +263,8 @@ def main() -> None:
           f"(goal <= 1.5); wall-clock total: {best_ours['total'] / best_cv['total']:.2f}")
     print(f"same inputs: KLT ours/cv2 {t_mk / t_ck:.2f} (ours includes no pyramid; cv2 builds both), "
           f"RANSAC ours/cv2 {t_mr / max(t_cr, 1e-12):.2f}; KLT positions within 0.05 px: {agree * 100:.1f} %")
+    if args.fit_settings >= 2:
+        print(runtime_model_fit(frames, cfg, K, args.fit_settings))
     print(f"peak traced memory: ours {peak_ours / 2**20:.1f} MiB, OpenCV-only {peak_cv / 2**20:.1f} MiB; "
           f"process max RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
 
