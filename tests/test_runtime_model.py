@@ -100,3 +100,51 @@ def test_fit_subset_of_columns():
     fit = R.fit_runtime_model(X, X @ true, columns=R.KLT_TERMS)
     np.testing.assert_allclose(fit.coefficients, true, rtol=1e-6, atol=1e-9)
     assert fit.r2 == pytest.approx(1.0)
+
+
+def test_trimmed_fit_ignores_preemption_spikes():
+    rng = np.random.default_rng(11)
+    X = _synthetic(rng, 1000)
+    true = R.RuntimeModelConfig().coefficients
+    y = X @ true + rng.normal(0, 5.0, 1000)
+    spikes = rng.random(1000) < 0.05
+    y[spikes] += rng.uniform(2000, 10000, spikes.sum())   # the scheduler took the core away
+    plain = R.fit_runtime_model(X, y)
+    fit, keep = R.fit_trimmed(X, y)
+    assert np.array_equal(~keep, spikes) or (~keep)[spikes].mean() > 0.95
+    assert keep[~spikes].mean() > 0.98
+    err_plain = np.abs(np.array(plain.coefficients) - true) / true
+    err_trim = np.abs(np.array(fit.coefficients) - true) / true
+    assert err_trim.max() < 0.1 < err_plain.max()
+
+
+def test_calibrate_runtime_cli_saves_a_loadable_config(fixture_store, tmp_path):
+    from typer.testing import CliRunner
+
+    from vo_rl.cli import app
+
+    out = tmp_path / "rt.local.yaml"
+    res = CliRunner().invoke(app, ["calibrate-runtime", fixture_store, "--frames", "6",
+                                   "--settings", "4", "--seed", "1", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "R^2" in res.output and "nu6" in res.output
+    cfg = load_yaml_config(R.RuntimeModelConfig, out, "runtime_model")
+    assert min(cfg.coefficients) >= 0 and cfg.beta0 == 10.0
+    import yaml
+
+    cal = yaml.safe_load(out.read_text())["calibration"]
+    assert cal["n_samples"] + cal["n_dropped_outliers"] == 6 * 4
+    assert cal["clock"] == "cpu" and -1.0 <= cal["r2"] <= 1.0
+
+
+def test_calibration_settings_are_seeded(fixture_store):
+    from vo_rl.calibrate import CalibrationConfig, collect_samples
+    from vo_rl.frontend.config import FrontendConfig
+
+    cfg = CalibrationConfig(frames=4, settings=3, seed=5, warmup_frames=2)
+    a = collect_samples(fixture_store, FrontendConfig(), cfg, progress=False)
+    b = collect_samples(fixture_store, FrontendConfig(), cfg, progress=False)
+    # same seed: same settings and frames, so the same counters (times differ, counts do not)
+    for k in ("n_klt", "patch_size_px", "n_ransac", "N_ransac"):
+        np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
+    assert a.n_klt.size == 12 and len(set(a.patch_size_px)) > 1

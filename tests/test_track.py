@@ -91,3 +91,125 @@ def test_jsonl_round_trip(tmp_path):
     path = T.write_jsonl(tmp_path / "sub" / "r.jsonl", recs)
     assert T.read_jsonl(path) == recs
     assert not list((tmp_path / "sub").glob("*.tmp"))
+
+
+# ----------------------------------------------------------------------------- on fixture stores
+TRAJ = "Fixture/Data_easy/P000"
+
+
+def _build_store(root, *, size, frames, rate_hz, exposure_ms=None):
+    """synth -> convert (-> augment when exposure_ms is given) with the project's own stages."""
+    from vo_data.stages.convert import ConvertConfig, convert
+    from vo_data.synth.writer import SynthConfig, write_synth
+
+    write_synth(root / "raw", SynthConfig(trajectories=1, frames=frames, size=size, rate_hz=rate_hz,
+                                          seed=0), progress=False)
+    store = root / "store.zarr"
+    convert(root / "raw", store, ConvertConfig(rate_hz=rate_hz), show_progress=False)
+    if exposure_ms is not None:
+        from vo_data.stages.augment import AugmentConfig, augment
+
+        augment(store, AugmentConfig(exposure_ms=exposure_ms), show_progress=False)
+    return str(store)
+
+
+def _run(store, regime, **kw):
+    from vo_data.regimes import Regime
+    from vo_rl.frontend.config import FrontendConfig, FrontendParams
+
+    return T.run_track(store, TRAJ, Regime(regime), FrontendParams(20, 15, 2.0), FrontendConfig(),
+                       progress=False, **kw)
+
+
+def test_iter_frames_reads_aligned_chunks(fixture_store):
+    import cv2
+
+    from vo_data import store as vstore
+
+    g = vstore.trajectory_group(vstore.open_store(fixture_store), TRAJ)
+    frames = list(T.iter_frames(g, "images/nominal", 0, 12))
+    assert [f.index for f in frames] == list(range(12))
+    assert frames[0].flow_px is None and frames[0].flow_mask is None
+    nominal, flow, mask = (np.asarray(g[k][:12]) for k in ("images/nominal", "flow_px", "flow_mask"))
+    for f in frames[1:]:
+        np.testing.assert_array_equal(f.gray, nominal[f.index])
+        np.testing.assert_array_equal(f.flow_px, flow[f.index - 1])
+        np.testing.assert_array_equal(f.flow_mask, mask[f.index - 1])
+    # the rgb fallback is OpenCV's grey of rgb, which is what the nominal stream holds
+    rgb = np.asarray(g["rgb"][5:8])
+    for f in T.iter_frames(g, "rgb", 5, 8, prefetch=False):
+        np.testing.assert_array_equal(f.gray, cv2.cvtColor(rgb[f.index - 5], cv2.COLOR_RGB2GRAY))
+
+
+def test_track_cli_end_to_end(fixture_store, tmp_path):
+    from typer.testing import CliRunner
+
+    from vo_rl.cli import app
+
+    out, png = tmp_path / "r.jsonl", tmp_path / "r.png"
+    res = CliRunner().invoke(app, ["track", fixture_store, "--trajectory", TRAJ, "--regime", "blur",
+                                   "--fast-threshold", "20", "--patch-size", "15", "--ransac-px", "2.0",
+                                   "--s", "3", "--frames", "15", "--json", str(out), "--plot", str(png)])
+    assert res.exit_code == 0, res.output
+    assert "Endpoint error" in res.output and "Over-budget frames" in res.output
+    recs = T.read_jsonl(out)
+    assert [r["frame"] for r in recs] == list(range(15))
+    for r in recs:
+        assert set(RECORD_KEYS) <= set(r)
+        assert (r["fast_threshold"], r["patch_size"], r["ransac_px"]) == (20, 15, 2.0)
+        assert r["regime"] == "blur" and r["image_source"] == "images/blur" and r["s"] == 3.0
+    assert recs[0]["epe_px_mean"] is None and recs[0]["n_tracked"] == 0
+    assert all(r["epe_px_mean"] is not None for r in recs[1:])
+    assert png.stat().st_size > 10_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # the summary printed is the summary of the records written
+    s = summarize(recs)
+    assert f"{s['epe_px_mean']:.3f}" in res.output
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--trajectory", "Fixture/Data_easy/P999"], "no trajectory"),
+    (["--trajectory", TRAJ, "--regime", "fog"], "--regime"),
+    (["--trajectory", TRAJ, "--patch-size", "16"], "patch_size"),
+    (["--trajectory", TRAJ, "--fast-threshold", "300"], "fast_threshold"),
+])
+def test_track_cli_user_errors(fixture_store, args, needle):
+    from typer.testing import CliRunner
+
+    from vo_data.errors import UserError
+    from vo_rl.cli import app
+
+    res = CliRunner().invoke(app, ["track", fixture_store, *args])
+    assert isinstance(res.exception, UserError) and needle in str(res.exception)
+
+
+def test_track_user_error_is_one_line_exit_2(fixture_store):
+    import subprocess
+    import sys
+
+    p = subprocess.run([sys.executable, "-m", "vo_rl.cli", "track", fixture_store, "--trajectory",
+                        "Nope/Data_easy/P000"], capture_output=True, text=True)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1 and "no trajectory" in p.stderr
+
+
+def test_track_falls_back_to_rgb_with_notice(tmp_path):
+    store = _build_store(tmp_path, size=64, frames=6, rate_hz=10.0)
+    notices = []
+    res = _run(store, "blur", notice=notices.append)
+    assert res.source == "rgb" and len(res.records) == 6
+    assert len(notices) == 1 and "images/blur" in notices[0] and "rgb" in notices[0]
+
+
+@pytest.mark.slow
+def test_epe_small_on_nominal_and_grows_with_blur_and_noise(tmp_path):
+    """EPE of the frontend against the fixture's ray-cast flow, per regime.
+
+    At fixture sizes the paper's 12.5 ms exposure blurs by well under a pixel and changes EPE by
+    a few percent, so this store uses a 360-degree shutter at 5 Hz (exposure = frame interval,
+    blur ~ the inter-frame motion) to make the blur regime measurably harder.
+    """
+    store = _build_store(tmp_path, size=128, frames=24, rate_hz=5.0, exposure_ms=200.0)
+    epe = {r: _run(store, r).summary["epe_px_mean"] for r in ("nominal", "blur", "blur_noise")}
+    assert epe["nominal"] < 0.5
+    assert epe["blur"] > 1.05 * epe["nominal"]
+    assert epe["blur_noise"] > 1.3 * epe["nominal"] and epe["blur_noise"] > epe["blur"]

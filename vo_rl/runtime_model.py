@@ -169,3 +169,31 @@ def fit_runtime_model(X: np.ndarray, measured_us: np.ndarray, *, nonneg: bool = 
                       rmse_us=float(np.sqrt(np.mean((y - pred) ** 2))),
                       mean_measured_us=float(y.mean()), n_samples=int(y.size),
                       term_mean_us=tuple(float(v) for v in (X * coef).mean(axis=0)))
+
+
+def fit_trimmed(X: np.ndarray, measured_us: np.ndarray, *, k: float = 4.0, rounds: int = 3,
+                columns: tuple[int, ...] = tuple(range(7))) -> tuple[RuntimeFit, np.ndarray]:
+    """Non-negative fit that drops timing outliers (pre-emption spikes) and refits.
+
+    After each fit, samples whose residual lies more than ``k`` robust standard deviations
+    (1.4826 x the median absolute deviation of the residuals) ABOVE the median residual are left
+    out of the next fit. One-sided on purpose: being pre-empted or losing the cache only ever
+    adds wall time, so the heavy upper tail of timings on a shared machine is not the frontend's
+    work, while a sample faster than the model is evidence against the model and stays.
+
+    Returns:
+        (fit on the kept samples, keep (N,) bool).
+    """
+    X = np.asarray(X, dtype=np.float64)
+    y = np.asarray(measured_us, dtype=np.float64).reshape(-1)
+    keep = np.ones(y.size, dtype=bool)
+    fit = fit_runtime_model(X, y, columns=columns)
+    for _ in range(rounds):
+        res = y - X @ np.array(fit.coefficients)
+        sigma = 1.4826 * float(np.median(np.abs(res[keep] - np.median(res[keep]))))
+        new = (res - np.median(res[keep])) <= k * sigma if sigma > 0 else keep
+        if new.sum() < 8 or np.array_equal(new, keep):
+            break
+        keep = new
+        fit = fit_runtime_model(X[keep], y[keep], columns=columns)
+    return fit, keep

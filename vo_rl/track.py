@@ -127,6 +127,18 @@ def tracked_ages(update: Any) -> np.ndarray:
     return ages[np.isfinite(prev).all(1)]
 
 
+def warm_up(frontend: Any, gray: np.ndarray, params: Any) -> None:
+    """Run both update paths (detect-only and track) once on ``gray``, then reset the frontend.
+
+    The first calls compile or load the numba kernels (hundreds of ms); without this the first
+    measured runtimes would time the compiler, not the frontend.
+    """
+    frontend.reset()
+    frontend.update(gray, params)
+    frontend.update(gray, params)
+    frontend.reset()
+
+
 def track_frames(frontend: Any, frames: Iterable[Frame], params: Any, reward_cfg: RewardConfig,
                  runtime_cfg: RuntimeModelConfig,
                  params_at: Callable[[int], Any] | None = None) -> Iterator[tuple[dict, Any]]:
@@ -242,7 +254,8 @@ def run_track(store: str, trajectory: str, regime: Regime, params: Any, frontend
     n = int(group[source].shape[0]) if max_frames is None else min(int(max_frames),
                                                                     int(group[source].shape[0]))
     frontend = KLTFrontend(frontend_cfg, intrinsics(group))
-    frontend.reset()
+    if n > 0:
+        warm_up(frontend, next(iter_frames(group, source, 0, 1, prefetch=False)).gray, params)
     extra = {"trajectory": trajectory, "regime": regime.value, "image_source": source,
              "rate_hz": rate_hz, "s": reward_cfg.s}
     records: list[dict[str, Any]] = []
@@ -332,21 +345,23 @@ def plot_track(records: Sequence[dict[str, Any]], path: str | Path, title: str =
 
 
 def summary_table(summary: dict[str, Any], title: str = "") -> Any:
-    """A rich Table with the columns of the paper's Table IV (mean / median)."""
+    """A rich Table of the paper's Table IV columns, one row per column (mean / median)."""
     from rich.table import Table
 
-    def mm(key: str, fmt: str = "{:.3f}") -> str:
-        a, b = summary.get(f"{key}_mean"), summary.get(f"{key}_median")
-        f = lambda v: "—" if v is None else fmt.format(v)  # noqa: E731
-        return f"{f(a)} / {f(b)}"
+    def f(v: Any, fmt: str = "{:.3f}") -> str:
+        return "—" if v is None else fmt.format(v)
 
     tab = Table(title=title or None)
-    for name in ("Runtime model [ms]", "Runtime measured [ms]", "EPE [px]", "Coverage",
-                 "Feature age [frames]", "N_fts<8", "N_fts<20", "Over budget", "Reward", "Frames"):
-        tab.add_column(name, justify="right")
-    rm = summary.get("reward_mean")
-    tab.add_row(mm("runtime_ms"), mm("runtime_measured_ms"), mm("epe_px"), mm("coverage"),
-                mm("feature_age"), str(summary["n_fts_lt8"]), str(summary["n_fts_lt20"]),
-                str(summary["over_budget_frames"]), "—" if rm is None else f"{rm:.3f}",
-                str(summary["n_frames"]))
+    tab.add_column("Table IV column")
+    tab.add_column("mean", justify="right")
+    tab.add_column("median", justify="right")
+    for label, key in (("Runtime, model (ms)", "runtime_ms"),
+                       ("Runtime, measured (ms)", "runtime_measured_ms"),
+                       ("Endpoint error (px)", "epe_px"), ("Coverage", "coverage"),
+                       ("Feature age (frames)", "feature_age")):
+        tab.add_row(label, f(summary.get(f"{key}_mean")), f(summary.get(f"{key}_median")))
+    for label, key in (("Frames with N_fts < 8", "n_fts_lt8"), ("Frames with N_fts < 20", "n_fts_lt20"),
+                       ("Over-budget frames", "over_budget_frames"), ("Frames", "n_frames")):
+        tab.add_row(label, str(summary[key]), "")
+    tab.add_row("Reward", f(summary.get("reward_mean")), "")
     return tab
