@@ -91,3 +91,47 @@ def test_static_presets(tmp_path):
         static_params("20,14,2.0")
     with pytest.raises(UserError, match="fast_threshold"):
         static_params("300,15,2.0")
+
+
+def test_dataset_presets_from_configs():
+    # OpenVINS dataset configs (fast thresholds): euroc 20, tum_vi 20, uzhfpv indoor 50, outdoor 25.
+    for name, fast in (("euroc", 20), ("tum_vi", 20), ("uzhfpv_indoor", 50), ("uzhfpv_indoor_45", 50),
+                       ("uzhfpv_outdoor", 25), ("uzhfpv_outdoor_45", 50)):
+        p = static_params(name)
+        assert (p.fast_threshold, p.patch_size, p.ransac_px) == (fast, 15, 2.0), name
+
+
+def test_pso_on_fixture_data_improves_the_training_reward(tmp_path):
+    """`vo-rl pso` end to end on a fixture store: the result beats its initial swarm."""
+    import subprocess
+    import sys
+
+    import yaml
+
+    from conftest import make_fixture_store
+    from vo_rl.baselines import load_pso_result
+    from vo_rl.evaluate import StaticController, mean_reward, play
+    from vo_rl.splits import resolve_split
+    from vo_rl.train import load_train_config
+
+    store = make_fixture_store(tmp_path / "data", trajectories=2, frames=12, size=64)
+    cfg = tmp_path / "train.yaml"
+    cfg.write_text(yaml.safe_dump({"train": {
+        "splits": {"train": ["*/P000"], "test": ["*/P001"]},
+        "env": {"loader": {"schedule": {"min_hold": 3, "max_hold": 6}}}}}))
+    out = tmp_path / "pso.yaml"
+    proc = subprocess.run([sys.executable, "-m", "vo_rl.cli", "pso", "--data", store, "--config", str(cfg),
+                           "--out", str(out), "--budget", "30", "--particles", "6", "--workers", "2",
+                           "--seed", "0", "--s", "3", "--quiet"], capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    res = load_pso_result(out)
+    assert res["reward"] > res["initial_swarm"]["best_reward"]
+    assert res["s"] == 3.0 and res["split"] == "train" and res["budget"] == 30 and res["seed"] == 0
+    assert res["n_frames"] == 12 and res["trajectories"][0].endswith("Fixture/Data_easy/P000")
+    # The recorded reward is the training split's mean reward of the recorded parameters.
+    tc = load_train_config(cfg)
+    env_cfg = tc.env.__class__(**{**tc.env.__dict__, "reward": tc.env.reward.__class__(s=3.0)})
+    refs = resolve_split([store], tc.splits, "train")
+    again = mean_reward(play(refs, env_cfg, 0, StaticController(res["frontend_params"])))
+    assert again == pytest.approx(res["reward"], abs=1e-12)
