@@ -262,15 +262,16 @@ def test_validate_catches_each_fault(tmp_path, monkeypatch, capsys):
     chunk = url / "Fixture/Data_easy/P001/rgb/c/1/0/0/0"  # frames 2-3 of P001's RGB
     chunk.write_bytes(b"garbage")
     zarr.open_group(str(url / "Fixture/Data_easy/P001"), mode="r+").attrs["complete"] = False
+    (url / "Fixture/Data_easy/P001/flow_mask/c/2/0/0").unlink()  # a lost chunk (frames 4-5)
 
     code, out, _ = run_cli(monkeypatch, capsys, "validate", url)
     assert code == 1
     lines = out.strip().splitlines()
-    assert len(lines) == 6, lines
+    assert len(lines) == 7, lines
     p0, p1 = f"{url}/Fixture/Data_easy/P000", f"{url}/Fixture/Data_easy/P001"
     expected = [f"{url}: consolidated metadata is stale for 2 node(s)", f"{p0}: K", f"{p0}/depth_m: non-finite values (first at frame 3)",
                 f"{p0}/stamp_s: stamps not strictly increasing at frame 3", f"{p1}: incomplete",
-                f"{p1}/rgb: unreadable"]
+                f"{p1}/rgb: unreadable", f"{p1}/flow_mask: 1 of 3 chunk(s) missing"]
     for want in expected:
         assert sum(want in line for line in lines) == 1, (want, lines)
 
@@ -287,5 +288,50 @@ def test_validate_catches_wrong_shapes(tmp_path, monkeypatch, capsys):
     assert code == 1
     assert "flow_mask: is (4, 8, 8) uint8; expected (3, 8, 8) uint8" in out
     assert "images/blur: 3 frames; expected T = 4" in out
+    assert "images/blur: 1 of 1 chunk(s) missing" in out  # created, never written
     assert "consolidated metadata is stale" in out  # the writes above bypassed vo_data.store
-    assert len(out.strip().splitlines()) == 3
+    assert len(out.strip().splitlines()) == 4
+
+
+def test_fixture_geometry_survives_ingest(tmp_path):
+    """Ray-cast scene points land on their pixels through the stored K and T_world_cam, and the
+    stored flow equals reprojection of the stored depth by the stored relative pose."""
+    from vo_data.synth.fixture import fixture
+    from vo_data.synth.scene import cast_rays
+    from vo_data.synth.writer import SynthConfig, write_synth
+
+    size, frames = 40, 4
+    write_synth(tmp_path / "raw", SynthConfig(env="Geo", trajectories=1, frames=frames, size=size, seed=3),
+                progress=False)
+    convert(tmp_path / "raw", tmp_path / "s.zarr", ConvertConfig(chunk_frames=3), show_progress=False)
+    g = store.open_store(str(tmp_path / "s.zarr"))["Geo/Data_easy/P000"]
+    K = np.asarray(g.attrs["K"])
+    T = g["T_world_cam"][:]
+    depth = g["depth_m"][:]
+    fx = fixture(3, "Geo", 0, size)
+
+    rng = np.random.default_rng(0)
+    u = rng.integers(0, size, 50).astype(float)
+    v = rng.integers(0, size, 50).astype(float)
+    for i in range(frames):
+        # ray-cast from the trajectory itself (not the pose file), through pixel centres
+        Tt = fx.pose_at(i / 10.0)
+        rays = np.stack([(u - (size - 1) / 2) / (size / 2), (v - (size - 1) / 2) / (size / 2), np.ones(50)], 1)
+        X = cast_rays(fx.scene, Tt[:3, 3], rays @ Tt[:3, :3].T).point
+        Xc = (X - T[i, :3, 3]) @ T[i, :3, :3]  # R^T (X - t): world -> stored camera
+        uv = (Xc @ K.T)[:, :2] / Xc[:, 2:3]
+        np.testing.assert_allclose(uv, np.stack([u, v], 1), atol=1e-6)
+        np.testing.assert_allclose(Xc[:, 2], depth[i, v.astype(int), u.astype(int)], rtol=1e-5)
+
+    flow, mask = g["flow_px"][:], g["flow_mask"][:]
+    vv, uu = np.mgrid[0:size, 0:size].astype(float)
+    for i in range(frames - 1):
+        z = depth[i].astype(float)
+        P0 = np.stack([(uu - K[0, 2]) / K[0, 0] * z, (vv - K[1, 2]) / K[1, 1] * z, z], -1)
+        T_c1_c0 = np.linalg.inv(T[i + 1]) @ T[i]
+        P1 = P0 @ T_c1_c0[:3, :3].T + T_c1_c0[:3, 3]
+        expect = np.stack([K[0, 0] * P1[..., 0] / P1[..., 2] + K[0, 2] - uu,
+                           K[1, 1] * P1[..., 1] / P1[..., 2] + K[1, 2] - vv], -1)
+        ok = mask[i] == 0
+        assert ok.mean() > 0.3
+        assert np.abs(flow[i][ok] - expect[ok]).max() <= 1 / 128 + 1e-4

@@ -191,6 +191,10 @@ def _check_values(where: str, name: str, arr: zarr.Array) -> list[str]:
     faults = []
     prev_stamp = -np.inf
     try:
+        stored, expected = arr.nchunks_initialized, arr.nchunks
+        if stored != expected:  # the store writes every chunk, zero ones included
+            return [f"{where}/{name}: {expected - stored} of {expected} chunk(s) missing; expected "
+                    "every chunk stored"]
         for s, block in _blocks(arr):
             if arr.dtype.kind == "f" and not np.isfinite(block).all():
                 bad = np.argwhere(~np.isfinite(block.reshape(block.shape[0], -1)))[0, 0] + s

@@ -74,21 +74,22 @@ def _blosc(cname: str, clevel: int, shuffle: str) -> zc.BloscCodec:
     return zc.BloscCodec(cname=cname, clevel=clevel, shuffle=shuffle)
 
 
-# Named compressors per array, chosen by measurement on fixture scenes (see the README's
-# "Compression (measured)" and `benchmarks/bench_convert.py --codecs`). Keys are array names, or
-# the first path element of nested arrays ("images", "embed"); other arrays fall back by dtype.
+# Named compressors per array, chosen by measurement on 640 px fixture scenes (README,
+# "Compression (measured)"; `benchmarks/bench_convert.py --codecs`): the best ratio whose encode
+# stays cheap next to PNG decoding (ingest must cost at most 1.5x the decode). Keys are array
+# names, or the first path element of nested arrays ("images", "embed"); others fall back by dtype.
 CODECS: dict[str, tuple[Any, ...]] = {
-    "rgb": (zc.ZstdCodec(level=1),),
-    "depth_m": (_blosc("zstd", 1, "shuffle"),),
-    "flow_px": (_blosc("zstd", 1, "shuffle"),),
-    "flow_mask": (zc.ZstdCodec(level=1),),
+    "rgb": (zc.ZstdCodec(level=1),),  # 1.7x at ~460 MB/s; zstd-3 gains 15% at half the speed
+    "depth_m": (_blosc("lz4", 5, "shuffle"),),  # 2.2x at ~1.4 GB/s; zstd variants 2.4x at 1/5
+    "flow_px": (_blosc("lz4", 5, "bitshuffle"),),  # 5.0x at ~1.1 GB/s; zstd-1-bitshuffle 6.3x at 1/3
+    "flow_mask": (zc.ZstdCodec(level=3),),  # mostly 0: ~500x at GB/s
     "T_world_cam": (zc.ZstdCodec(level=3),),
     "stamp_s": (zc.ZstdCodec(level=3),),
-    "images": (zc.ZstdCodec(level=1),),
-    "embed": (_blosc("zstd", 3, "shuffle"),),
+    "images": (zc.ZstdCodec(level=1),),  # 8-bit frames like rgb
+    "embed": (_blosc("lz4", 5, "shuffle"),),
 }
-_FALLBACK_INT = (zc.ZstdCodec(level=1),)
-_FALLBACK_FLOAT = (_blosc("zstd", 1, "shuffle"),)
+_FALLBACK_INT = (zc.ZstdCodec(level=3),)
+_FALLBACK_FLOAT = (_blosc("lz4", 5, "shuffle"),)
 
 
 def base_arrays(frames: int, height: int, width: int) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
@@ -295,6 +296,9 @@ def _create_array(group: zarr.Group, name: str, shape: tuple[int, ...], dtype: A
     return parent.create_array(
         leaf, shape=shape, dtype=dtype, chunks=chunks, compressors=codecs_for(name, dtype),
         fill_value=0, attributes=_json_clean(dict(attrs or {})), overwrite=True,
+        # every chunk is stored, even all-zero ones: a missing chunk then always means damage
+        # (validate checks), and zarr skips a full pass over each chunk comparing it to the fill
+        config={"write_empty_chunks": True},
     )
 
 

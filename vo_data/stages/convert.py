@@ -20,7 +20,6 @@ incomplete, and the run exits non-zero. Fix the file and rerun: only the failed 
 
 from __future__ import annotations
 
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -130,30 +129,6 @@ def _check_headers(paths: list[Path], hw: tuple[int, int], what: str) -> None:
                             "frame 0's RGB image")
 
 
-def _check_png_crc(path: Path) -> None:
-    """Every PNG chunk's CRC-32 matches (about 3% of a decode).
-
-    libpng prints its own "libpng error: ..." line on stderr before OpenCV gives up on a corrupt
-    file; checking the CRCs first turns bit rot into our one-line error. (Belongs next to the PNG
-    codec in vo_data.tartanair; kept here until it moves there.)
-    """
-    try:
-        data = memoryview(path.read_bytes())
-    except OSError as e:
-        raise UserError(f"{path}: cannot read ({e.strerror})") from None
-    i, n = 8, len(data)
-    while i + 12 <= n:
-        end = i + 8 + int.from_bytes(data[i:i + 4], "big")
-        if end + 4 > n:
-            return  # truncated: the reader's IEND check names it
-        if zlib.crc32(data[i + 4:end]) != int.from_bytes(data[end:end + 4], "big"):
-            kind = bytes(data[i + 4:i + 8]).decode("ascii", "replace")
-            kind = kind if kind.isalpha() else "unnamed"
-            raise UserError(f"{path}: corrupt PNG (CRC mismatch in its {kind} chunk at byte {i}); "
-                            "expected an intact PNG")
-        i = end + 4
-
-
 def _check_depth_finite(depth: np.ndarray, path: Path) -> None:
     if not np.isfinite(depth).all():
         raise UserError(f"{path}: depth holds {int((~np.isfinite(depth)).sum())} non-finite value(s); "
@@ -221,9 +196,7 @@ def _write_trajectory(root, traj: RawTrajectory, cfg: ConvertConfig,
         rgb = np.empty((stop - start, h, w, 3), np.uint8)
         depth = np.empty((stop - start, h, w), np.float32)
         for j, i in enumerate(range(start, stop)):
-            _check_png_crc(rgb_paths[i])
             rgb[j] = read_rgb(rgb_paths[i], hw)
-            _check_png_crc(depth_paths[i])
             depth[j] = read_depth(depth_paths[i], hw)
             _check_depth_finite(depth[j], depth_paths[i])
         fstop = min(stop, t - 1)
@@ -231,8 +204,6 @@ def _write_trajectory(root, traj: RawTrajectory, cfg: ConvertConfig,
             flow = np.empty((fstop - start, h, w, 2), np.float32)
             mask = np.empty((fstop - start, h, w), np.uint8)
             for j, i in enumerate(range(start, fstop)):
-                if flow_paths[i].suffix == ".png":
-                    _check_png_crc(flow_paths[i])
                 flow[j], mask[j] = read_flow(flow_paths[i], hw)
             store.write_frames(out["flow_px"], start, flow)
             store.write_frames(out["flow_mask"], start, mask)
