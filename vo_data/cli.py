@@ -168,9 +168,9 @@ def synth(
 ) -> None:
     """Render fixture scenes (textured room + boxes) as raw trajectories in the TartanAirV2 layout.
 
-    Writes RGB, float32-in-RGBA depth, uint16 flow PNGs with mask codes and an NED pose file per
-    trajectory, each trajectory atomically. Trajectories already written with the same parameters
-    are skipped, so a rerun after an interruption finishes the job.
+    Per trajectory: RGB, float32-in-RGBA depth and uint16 flow PNGs (mask codes), an NED pose file.
+
+    Each trajectory is written atomically; ones already written with the same parameters are skipped.
     """
     from vo_data.synth.writer import SynthConfig, write_synth
 
