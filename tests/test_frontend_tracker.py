@@ -177,6 +177,9 @@ def test_config_defaults_and_presets(tmp_path):
     bad.write_text("frontend:\n  histogram: sharpen\n")
     with pytest.raises(UserError, match="histogram"):
         load_frontend_preset(bad)
+    bad.write_text("frontend:\n  num_pts: 20\n")
+    with pytest.raises(UserError, match="num_pts"):
+        load_frontend_preset(bad)
     bad.write_text("params:\n  patch_size: 16\n")
     with pytest.raises(UserError, match="patch_size"):
         load_frontend_preset(bad)

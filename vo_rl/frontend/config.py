@@ -81,6 +81,10 @@ class FrontendConfig:
         check_range("num_pts", self.num_pts, 1, 100000)
         check_range("grid_x", self.grid_x, 1, 100)
         check_range("grid_y", self.grid_y, 1, 100)
+        if self.num_pts < self.grid_x * self.grid_y:
+            raise UserError(f"num_pts = {self.num_pts} is smaller than grid_x * grid_y = "
+                            f"{self.grid_x * self.grid_y}; expected at least one point per cell "
+                            "(OpenVINS silently re-grids then; not supported)")
         check_range("min_px_dist", self.min_px_dist, 1, 1000)
         check_range("border_px", self.border_px, 0, 1000)
         check_range("pyr_levels", self.pyr_levels, 0, 10)
