@@ -9,7 +9,8 @@ by default, so CPU time is the work done and is robust to shared cores; the wall
 is printed too), goal <= 1.5. A second
 figure times just KLT and RANSAC of both on *identical* inputs (the points our frontend tracked
 in each frame). A third fits the paper's runtime model to the measured CPU time per update
-at random parameter settings and reports R^2 on held-out settings. Peak memory: tracemalloc peak of one pass of each, and the process max RSS.
+at random parameter settings and reports R^2 on held-out settings. Peak memory: tracemalloc
+peak of one pass of each, and the process max RSS.
 
     .venv/bin/python benchmarks/bench_frontend.py [--frames 40] [--size 640] [--repeats 5]
 """
@@ -97,7 +98,8 @@ class OpenCVFrontend:
                                               cfg.ransac_confidence)
                 inl = m.ravel().astype(bool) if m is not None else np.zeros(len(p0), bool)
             times["ransac"] = time.perf_counter() - t
-            inside = (p1[:, 0] >= 0) & (p1[:, 1] >= 0) & (p1[:, 0].astype(int) < w) & (p1[:, 1].astype(int) < h)
+            inside = ((p1[:, 0] >= 0) & (p1[:, 1] >= 0)
+                      & (p1[:, 0].astype(int) < w) & (p1[:, 1].astype(int) < h))
             self.pts = p1[st.ravel().astype(bool) & inl & inside]
         self.prev_eq = eq
         times["total"] = time.perf_counter() - t0
@@ -219,7 +221,8 @@ def main() -> None:
     if args.cv_threads > 0:
         cv2.setNumThreads(args.cv_threads)
     frames = make_frames(args.frames, args.size)
-    K = np.array([[args.size / 2, 0, (args.size - 1) / 2], [0, args.size / 2, (args.size - 1) / 2], [0, 0, 1]])
+    f, c = args.size / 2, (args.size - 1) / 2
+    K = np.array([[f, 0, c], [0, f, c], [0, 0, 1]])
     cfg = FrontendConfig(num_pts=args.num_pts)
     p = FrontendParams(args.fast_threshold, args.patch_size, args.ransac_px)
 
@@ -258,7 +261,8 @@ def main() -> None:
     print(f"{'section':10s} {'ours ms':>9s} {'opencv ms':>10s}")
     for k in SECTIONS:
         print(f"{k:10s} {best_ours[k] * 1e3:9.3f} {best_cv[k] * 1e3:10.3f}")
-    print(f"{'cpu':10s} {best_ours['cpu'] * 1e3:9.3f} {best_cv['cpu'] * 1e3:10.3f}   (process CPU time per update)")
+    print(f"{'cpu':10s} {best_ours['cpu'] * 1e3:9.3f} {best_cv['cpu'] * 1e3:10.3f}"
+          "   (process CPU time per update)")
     print(f"RATIO per-frame CPU time (median) ours / OpenCV-only: {best_ours['cpu'] / best_cv['cpu']:.2f}  "
           f"(goal <= 1.5); wall-clock total: {best_ours['total'] / best_cv['total']:.2f}")
     print(f"same inputs: KLT ours/cv2 {t_mk / t_ck:.2f} (ours includes no pyramid; cv2 builds both), "

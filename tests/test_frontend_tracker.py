@@ -163,7 +163,8 @@ def test_params_accept_numpy_scalars():
 
 def test_config_defaults_and_presets(tmp_path):
     c = FrontendConfig()
-    assert (c.num_pts, c.grid_x, c.grid_y, c.min_px_dist, c.pyr_levels, c.klt_max_iter) == (200, 5, 5, 10, 5, 30)
+    assert (c.num_pts, c.grid_x, c.grid_y, c.min_px_dist) == (200, 5, 5, 10)
+    assert (c.pyr_levels, c.klt_max_iter) == (5, 30)
     assert (c.klt_eps, c.ransac_confidence, c.ransac_min_points) == (0.01, 0.999, 10)
     assert c.histogram is HistogramMethod.HISTOGRAM
     names = sorted(p.stem for p in CONFIGS.glob("*.yaml"))
