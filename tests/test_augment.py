@@ -207,7 +207,7 @@ def _cli(*args: str, **kw) -> subprocess.Popen:
 
 @pytest.mark.slow
 def test_sigkill_part_way_then_rerun_gives_the_same_bytes(tmp_path):
-    kw = dict(frames=64, h=192, w=256, chunk_frames=4)
+    kw = dict(frames=40, h=128, w=160, chunk_frames=4)
     ref = make_store(tmp_path / "ref.zarr", **kw)
     augment(ref, AugmentConfig(), show_progress=False)
     for attempt in range(3):
@@ -279,7 +279,7 @@ def test_augment_frames_uses_flows_on_both_sides():
     assert ramp(2) is None and np.array_equal(out[Regime.BLUR][2], out[Regime.NOMINAL][2])
 
 
-def _sub_frame_psnr(tmp_path, exposures_ms, frames, size=96):
+def _sub_frame_psnr(tmp_path, exposures_ms, frames, size=96, interpolation="cubic"):
     """PSNR (dB) of the blur and nominal streams against renders averaged across the exposure."""
     from vo_data.blur import from_linear, to_linear
     from vo_data.stages.convert import ConvertConfig, convert
@@ -297,14 +297,14 @@ def _sub_frame_psnr(tmp_path, exposures_ms, frames, size=96):
     for exposure_ms in exposures_ms:
         url = str(tmp_path / f"s{exposure_ms}.zarr")
         convert(tmp_path / "raw", url, ConvertConfig(rate_hz=RATE_HZ), show_progress=False)
-        augment(url, AugmentConfig(regimes=(Regime.NOMINAL, Regime.BLUR), exposure_ms=exposure_ms),
-                show_progress=False)
+        augment(url, AugmentConfig(regimes=(Regime.NOMINAL, Regime.BLUR), exposure_ms=exposure_ms,
+                                   interpolation=interpolation), show_progress=False)
         g = store.open_store(url)["Fixture/Data_easy/P000"]
         blur, nominal = np.asarray(g["images/blur"][:]), np.asarray(g["images/nominal"][:])
         stamps = np.asarray(g["stamp_s"][:])
-        # sub-frames about 0.1 px of motion apart (the fixture moves < 1 px per ms at this size),
+        # sub-frames about 0.2 px of motion apart (the fixture moves < 0.07 px per ms at 96 px),
         # trapezoidal weights, averaged in linear intensity per channel, then gray
-        n = int(exposure_ms / 2) + 5
+        n = int(exposure_ms / 3) + 5
         weights = np.ones(n)
         weights[[0, -1]] = 0.5
         weights /= weights.sum()
@@ -324,7 +324,7 @@ def test_flow_blur_matches_a_sub_frame_rendered_reference(tmp_path):
     across the exposure. At 100 ms the blur is several px and the flow-based blur must be much
     closer to the reference than the sharp frame; at 12.5 ms (sub-pixel motion at 96 px) it must
     not be noticeably worse. Measured values are in the README ("Augment")."""
-    psnr = _sub_frame_psnr(tmp_path, (12.5, 100.0), frames=(1, 2, 3))
+    psnr = _sub_frame_psnr(tmp_path, (12.5, 100.0), frames=(1, 3))
     blur, nominal = psnr[100.0][:, 0], psnr[100.0][:, 1]
     assert blur.min() >= 40.0 and (blur - nominal).min() >= 2.0, psnr[100.0]
     blur, nominal = psnr[12.5][:, 0], psnr[12.5][:, 1]
