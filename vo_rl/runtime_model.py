@@ -101,7 +101,7 @@ def overrun(tau_hat_ms: float, s: float, beta0: float, budget_ms: float) -> floa
 
 def comp_reward(d_s: float) -> float:
     """r_comp = -0.5 min(D_s^2, 4), in [-2, 0]."""
-    return -0.5 * min(d_s * d_s, 4.0)
+    return -0.5 * min(d_s * d_s, 4.0) if d_s > 0 else 0.0
 
 
 @dataclass(frozen=True)
