@@ -135,7 +135,9 @@ def test_rerun_with_other_options_is_refused(tmp_path, monkeypatch, capsys):
 
 
 @pytest.mark.slow
-def test_two_workers_write_the_same_bytes(tmp_path):
+def test_two_workers_and_a_scheduler_write_the_same_bytes(tmp_path, monkeypatch, capsys):
+    from distributed import LocalCluster
+
     raw = tmp_path / "raw"
     for i in range(3):
         write_raw(raw, name=f"P00{i}", frames=5, height=8, width=8, seed=i)
@@ -143,6 +145,23 @@ def test_two_workers_write_the_same_bytes(tmp_path):
     report = convert(raw, tmp_path / "two.zarr", ConvertConfig(chunk_frames=2), workers=2, show_progress=False)
     assert report.count("converted") == 3
     assert tree_bytes(tmp_path / "one.zarr") == tree_bytes(tmp_path / "two.zarr")
+    with LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None) as cluster:
+        code, out, _ = run_cli(monkeypatch, capsys, "convert", raw, tmp_path / "sched.zarr", "--chunk-frames", "2",
+                               "--scheduler", cluster.scheduler_address)
+    assert code == 0 and "3 converted" in out
+    assert tree_bytes(tmp_path / "one.zarr") == tree_bytes(tmp_path / "sched.zarr")
+
+
+def test_single_trajectory_folder_and_memory_url(tmp_path, monkeypatch, capsys):
+    import uuid
+
+    c = write_raw(tmp_path / "raw", env="Env", frames=3, height=8, width=8)
+    url = f"memory://convert-{uuid.uuid4().hex}"
+    report = convert(c.path, url, show_progress=False)  # RAW_ROOT = one trajectory folder
+    assert [(o.key, o.status) for o in report.outcomes] == [("Env/Data_easy/P000", "converted")]
+    np.testing.assert_array_equal(store.open_store(url)["Env/Data_easy/P000"]["rgb"][:], c.rgb)
+    code, _, err = run_cli(monkeypatch, capsys, "convert", c.path, url, "--workers", "2")
+    assert code == 2 and "memory:// store lives in one process" in err
 
 
 def _groups(url: Path) -> dict[str, bool]:

@@ -100,7 +100,7 @@ def run_tasks(
 
     if scheduler is not None:
         try:
-            client = Client(scheduler, timeout="10s")
+            client = Client(scheduler, timeout="5s")
         except (OSError, TimeoutError) as e:
             raise UserError(f"--scheduler {scheduler}: cannot connect ({type(e).__name__}: {e}); "
                             "expected the address of a running dask scheduler, e.g. tcp://host:8786") from None

@@ -302,6 +302,13 @@ def _create_array(group: zarr.Group, name: str, shape: tuple[int, ...], dtype: A
     )
 
 
+def require_parents(root: zarr.Group, keys: Iterable[str]) -> None:
+    """Create the ``env/difficulty`` groups of ``keys`` up front, so parallel writers of sibling
+    trajectories never race to create the same parent."""
+    for parent in sorted({_split_key(k)[0] for k in keys}):
+        root.require_group(parent)
+
+
 def begin_trajectory(
     root: zarr.Group,
     key: str,

@@ -249,7 +249,8 @@ def convert(raw_root: str | Path, store_url: str | Path, config: ConvertConfig =
 
     url = _check_url(str(store_url), workers, scheduler)
     trajs = discover_trajectories(Path(raw_root), camera=config.camera, validate=False)
-    store.create_store(url)  # also drops stale consolidated metadata before any worker writes
+    root = store.create_store(url)  # also drops stale consolidated metadata before any worker writes
+    store.require_parents(root, [t.key for t in trajs])
     tasks = [ConvertTask(t, url, config) for t in trajs]
     # Frame totals for the bar come from the RGB folders (missing folders count 0 and fail later).
     totals = []
