@@ -32,19 +32,22 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+import cv2
 import numpy as np
 
 from vo_data import __version__, store
+from vo_data.blur import exposure_motion, motion_blur
 from vo_data.config import check_choice, check_range, config_to_dict
 from vo_data.errors import UserError
+from vo_data.noise import frame_rng, gamma_noise
 from vo_data.regimes import Regime
 
 STAGE = "augment"
 #: Bump when anything changes the bytes a stream gets for the same parameters.
 AUGMENT_VERSION = 1
 GRAY_CONVERSION = "cv2.COLOR_RGB2GRAY"
-#: Tap interpolation name -> OpenCV flag (cv2.INTER_LINEAR, cv2.INTER_CUBIC).
-INTERPOLATIONS = {"linear": 1, "cubic": 2}
+#: Tap interpolation name -> OpenCV flag.
+INTERPOLATIONS = {"linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC}
 
 
 def parse_regimes(value: str) -> tuple[Regime, ...]:
@@ -168,11 +171,6 @@ def augment_frames(rgb: np.ndarray, flows: np.ndarray, masks: np.ndarray, first_
     Returns:
         regime -> (len(frames),H,W) uint8, for ``config.regimes``.
     """
-    import cv2
-
-    from vo_data.blur import exposure_motion, motion_blur
-    from vo_data.noise import frame_rng, gamma_noise
-
     n, h, w = rgb.shape[:3]
     out = {r: np.empty((n, h, w), np.uint8) for r in config.regimes}
     need_blur = any(r.needs_blur for r in config.regimes)
@@ -225,8 +223,6 @@ def augment_trajectory(task: AugmentTask, progress: Callable[[int], None] | None
     the other trajectories of the run carry on.
     """
     if task.single_thread:
-        import cv2
-
         cv2.setNumThreads(1)
     try:
         root = store.open_store(task.store_url, "r+")
