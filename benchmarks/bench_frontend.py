@@ -185,22 +185,31 @@ def runtime_model_fit(frames, cfg, K, settings: int, seed: int = 0) -> str:
     for k in range(settings):
         p = FrontendParams(int(rng.integers(5, 60)), int(2 * rng.integers(1, 21) + 1),
                            float(3 * (rng.integers(0, 100) / 99) ** 2))
-        fe = KLTFrontend(cfg, K)
         start = int(rng.integers(0, max(len(frames) - 15, 1)))
-        for f in frames[start:start + 15]:
-            c = time.process_time()
-            r = fe.update(f, p)
-            if not r.detected_on_current:
-                rows.append((k, r.n_klt, p.patch_size, r.n_ransac, r.N_ransac,
-                             1e6 * (time.process_time() - c)))
+        passes = []
+        for _ in range(2):  # the faster of two passes per frame (shared cores)
+            fe = KLTFrontend(cfg, K)
+            out = []
+            for f in frames[start:start + 15]:
+                c = time.process_time()
+                r = fe.update(f, p)
+                out.append((r.detected_on_current, r.n_klt, r.n_ransac, r.N_ransac,
+                            1e6 * (time.process_time() - c)))
+            passes.append(out)
+        for (first, nk, nr, Nr, t0), (_, _, _, _, t1) in zip(*passes):
+            if not first:
+                rows.append((k, nk, p.patch_size, nr, Nr, min(t0, t1)))
     a = np.array(rows, float)
     X = rm.design_matrix(a[:, 1], a[:, 2], a[:, 3], a[:, 4])
     train = a[:, 0] % 2 == 0
-    fit = rm.fit_runtime_model(X[train], a[train, 5])
+    fit, keep = rm.fit_trimmed(X[train], a[train, 5])
     pred = X[~train] @ np.array(fit.coefficients)
-    return (f"runtime model (Table II form) fitted to CPU time of {train.sum()} updates at "
-            f"{(settings + 1) // 2} settings: R^2 {fit.r2:.3f}; on {(~train).sum()} updates at "
-            f"{settings // 2} held-out settings: R^2 {rm.r_squared(a[~train, 5], pred):.3f}")
+    rel = np.median(np.abs(pred - a[~train, 5]) / a[~train, 5])
+    return (f"runtime model (Table II form, trimmed NNLS) fitted to CPU time of "
+            f"{keep.sum()}/{train.sum()} "
+            f"updates at {(settings + 1) // 2} settings: R^2 {fit.r2:.3f}; on {(~train).sum()} updates "
+            f"at {settings // 2} held-out settings: R^2 {rm.r_squared(a[~train, 5], pred):.3f}, "
+            f"median relative error {100 * rel:.0f} %")
 
 
 def main() -> None:
