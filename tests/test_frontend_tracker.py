@@ -42,7 +42,7 @@ def test_ids_ages_and_flow_over_a_sequence():
         assert r.frame_index == t and r.params == P
         assert r.ids.dtype == np.int64 and r.pts.dtype == np.float32
         assert r.ages.dtype == np.int32 and r.prev_pts.dtype == np.float32
-        assert len(np.unique(r.ids)) == len(r.ids)
+        assert np.all(np.diff(r.ids) > 0)  # unique, ascending (= order of birth)
         if t == 0:
             assert r.detected_on_current and r.n_tracked == 0 and r.n_klt == 0
             assert np.array_equal(r.ids, np.arange(len(r.ids))) and np.all(r.ages == 0)

@@ -21,12 +21,13 @@ One ``update(gray_t, params)`` (OpenVINS TrackKLT::feed_monocular, monocular, no
       pruned tracks are dropped for good), then grid FAST with ``params.fast_threshold``; new
       tracks are born on the previous frame at their refined corner.
    b. ``klt``: pyramidal LK from the previous to the current pyramid for all those points
-      (pruned tracks + new ones), initial guess = previous position, window
+      (the live tracks that survived pruning, then the new corners), initial guess = previous position, window
       ``params.patch_size``, levels ``min(pyr_levels, OpenCV's limit for that window)``.
    c. ``ransac``: if at least ``config.ransac_min_points`` points went into KLT, RANSAC
       fundamental matrix on all of them (KLT failures included, as OpenVINS does) in normalised
       coordinates ``((u - cx) / fx, (v - cy) / fy)`` with threshold
-      ``params.ransac_px / max(fx, fy)`` and ``config.ransac_confidence``; else skipped.
+      ``params.ransac_px / max(fx, fy)`` (0 means OpenCV's fallback, 3 normalised units: no
+      rejection in practice) and ``config.ransac_confidence``; else skipped.
    d. A track survives if KLT status, RANSAC inlier (or RANSAC skipped) and its new position is
       inside the image (``x >= 0, y >= 0, int(x) < W, int(y) < H``).
 
@@ -45,8 +46,8 @@ UpdateResult (one per update; N = live tracks after the update, in id order of b
 * ``prev_pts`` (N, 2) float32: position in the previous frame (for new tracks, their refined
   corner there); NaN for tracks born on the current frame (only in step-3 updates, where all
   rows are NaN). ``pts - prev_pts`` is the measured flow for EPE against ground truth.
-* ``n_features``: points handed to KLT (pruned live tracks + new detections); in a step-3
-  update, the number of detections.
+* ``n_features``: the raw feature count, points handed to KLT (live tracks that survived
+  pruning + new detections); in a step-3 update, the number of detections.
 * ``n_tracked``: tracks carried from the previous to this frame (rows with finite
   ``prev_pts``); 0 in a step-3 update.
 * ``n_detected``: corners added this update (on the previous frame in step 4, current in 3).
