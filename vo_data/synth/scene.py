@@ -18,11 +18,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
-from vo_data.synth.textures import pack_textures, sample
+from vo_data.synth.textures import pack_textures, trilinear
 
 N_ROOM_FACES = 6
+CHUNK = 4096  # rays per parallel work item
 # Mip selection: the pixel footprint on the surface is distance/focal stretched by
 # cos(incidence)**-OBLIQUE_EXP (0.5: the geometric mean of the footprint's two axes), and the level is
 # log2(footprint) + MIP_BIAS: pyramid level k carries a Gaussian of sigma ~ 0.58 * 2**k texels, so a
@@ -101,7 +102,7 @@ class Hits:
     st_m: np.ndarray
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def _cast_kernel(o: np.ndarray, d: np.ndarray, room_min: np.ndarray, room_max: np.ndarray,
                  box_R: np.ndarray, box_c: np.ndarray, box_half: np.ndarray,
                  t_out: np.ndarray, surf_out: np.ndarray, normal_out: np.ndarray,
@@ -110,83 +111,84 @@ def _cast_kernel(o: np.ndarray, d: np.ndarray, room_min: np.ndarray, room_max: n
     frame from outside); keep the nearest; then the hit's facing normal and in-plane coordinates."""
     n = d.shape[0]
     n_boxes = box_c.shape[0]
-    ol = np.empty(3)
-    dl = np.empty(3)
-    for r in range(n):
-        ro = r if o.shape[0] > 1 else 0  # one shared origin or one per ray
-        ox, oy, oz = o[ro, 0], o[ro, 1], o[ro, 2]
-        t = np.inf
-        face = 0
-        for a in range(3):
-            da = d[r, a]
-            if da > 0:
-                ta = (room_max[a] - o[ro, a]) / da
-                if ta < t:
-                    t = ta
-                    face = 2 * a + 1
-            elif da < 0:
-                ta = (room_min[a] - o[ro, a]) / da
-                if ta < t:
-                    t = ta
-                    face = 2 * a
-        surf = face
-        for b in range(n_boxes):
-            for a in range(3):  # box frame: R^T (p - c)
-                ol[a] = (box_R[b, 0, a] * (ox - box_c[b, 0]) + box_R[b, 1, a] * (oy - box_c[b, 1])
-                         + box_R[b, 2, a] * (oz - box_c[b, 2]))
-                dl[a] = box_R[b, 0, a] * d[r, 0] + box_R[b, 1, a] * d[r, 1] + box_R[b, 2, a] * d[r, 2]
-            t_near = -np.inf
-            t_far = np.inf
-            near_face = 0
-            miss = False
+    for chunk in prange((n + CHUNK - 1) // CHUNK):  # parallel over independent rays
+        ol = np.empty(3)
+        dl = np.empty(3)
+        for r in range(chunk * CHUNK, min(n, (chunk + 1) * CHUNK)):
+            ro = r if o.shape[0] > 1 else 0  # one shared origin or one per ray
+            ox, oy, oz = o[ro, 0], o[ro, 1], o[ro, 2]
+            t = np.inf
+            face = 0
             for a in range(3):
-                h = box_half[b, a]
-                if dl[a] == 0.0:
-                    if ol[a] < -h or ol[a] > h:
-                        miss = True
-                        break
+                da = d[r, a]
+                if da > 0:
+                    ta = (room_max[a] - o[ro, a]) / da
+                    if ta < t:
+                        t = ta
+                        face = 2 * a + 1
+                elif da < 0:
+                    ta = (room_min[a] - o[ro, a]) / da
+                    if ta < t:
+                        t = ta
+                        face = 2 * a
+            surf = face
+            for b in range(n_boxes):
+                for a in range(3):  # box frame: R^T (p - c)
+                    ol[a] = (box_R[b, 0, a] * (ox - box_c[b, 0]) + box_R[b, 1, a] * (oy - box_c[b, 1])
+                             + box_R[b, 2, a] * (oz - box_c[b, 2]))
+                    dl[a] = box_R[b, 0, a] * d[r, 0] + box_R[b, 1, a] * d[r, 1] + box_R[b, 2, a] * d[r, 2]
+                t_near = -np.inf
+                t_far = np.inf
+                near_face = 0
+                miss = False
+                for a in range(3):
+                    h = box_half[b, a]
+                    if dl[a] == 0.0:
+                        if ol[a] < -h or ol[a] > h:
+                            miss = True
+                            break
+                        continue
+                    t1 = (-h - ol[a]) / dl[a]
+                    t2 = (h - ol[a]) / dl[a]
+                    lo_t = min(t1, t2)
+                    hi_t = max(t1, t2)
+                    if lo_t > t_near:
+                        t_near = lo_t
+                        # moving towards -axis enters through the +half face (odd index)
+                        near_face = 2 * a + (1 if dl[a] < 0 else 0)
+                    if hi_t < t_far:
+                        t_far = hi_t
+                if miss or t_near > t_far or t_near <= 1e-9 or t_near >= t:
                     continue
-                t1 = (-h - ol[a]) / dl[a]
-                t2 = (h - ol[a]) / dl[a]
-                lo_t = min(t1, t2)
-                hi_t = max(t1, t2)
-                if lo_t > t_near:
-                    t_near = lo_t
-                    # moving towards -axis enters through the +half face (odd index)
-                    near_face = 2 * a + (1 if dl[a] < 0 else 0)
-                if hi_t < t_far:
-                    t_far = hi_t
-            if miss or t_near > t_far or t_near <= 1e-9 or t_near >= t:
-                continue
-            t = t_near
-            surf = N_ROOM_FACES + 6 * b + near_face
-        t_out[r] = t
-        surf_out[r] = surf
-        px, py, pz = ox + t * d[r, 0], oy + t * d[r, 1], oz + t * d[r, 2]
-        if surf < N_ROOM_FACES:
-            face = surf
-            local0, local1, local2 = px, py, pz
-        else:
-            b = (surf - N_ROOM_FACES) // 6
-            face = (surf - N_ROOM_FACES) % 6
-            qx, qy, qz = px - box_c[b, 0], py - box_c[b, 1], pz - box_c[b, 2]
-            local0 = box_R[b, 0, 0] * qx + box_R[b, 1, 0] * qy + box_R[b, 2, 0] * qz
-            local1 = box_R[b, 0, 1] * qx + box_R[b, 1, 1] * qy + box_R[b, 2, 1] * qz
-            local2 = box_R[b, 0, 2] * qx + box_R[b, 1, 2] * qy + box_R[b, 2, 2] * qz
-        axis = face // 2
-        sign = 1.0 if face % 2 == 1 else -1.0
-        if surf < N_ROOM_FACES:  # seen from inside the room: the normal faces inwards
-            for a in range(3):
-                normal_out[r, a] = -sign if a == axis else 0.0
-        else:  # outward normal of the box face, rotated to the world
-            for a in range(3):
-                normal_out[r, a] = box_R[b, a, axis] * sign
-        if axis == 0:
-            st_out[r, 0], st_out[r, 1] = local1, local2
-        elif axis == 1:
-            st_out[r, 0], st_out[r, 1] = local0, local2
-        else:
-            st_out[r, 0], st_out[r, 1] = local0, local1
+                t = t_near
+                surf = N_ROOM_FACES + 6 * b + near_face
+            t_out[r] = t
+            surf_out[r] = surf
+            px, py, pz = ox + t * d[r, 0], oy + t * d[r, 1], oz + t * d[r, 2]
+            if surf < N_ROOM_FACES:
+                face = surf
+                local0, local1, local2 = px, py, pz
+            else:
+                b = (surf - N_ROOM_FACES) // 6
+                face = (surf - N_ROOM_FACES) % 6
+                qx, qy, qz = px - box_c[b, 0], py - box_c[b, 1], pz - box_c[b, 2]
+                local0 = box_R[b, 0, 0] * qx + box_R[b, 1, 0] * qy + box_R[b, 2, 0] * qz
+                local1 = box_R[b, 0, 1] * qx + box_R[b, 1, 1] * qy + box_R[b, 2, 1] * qz
+                local2 = box_R[b, 0, 2] * qx + box_R[b, 1, 2] * qy + box_R[b, 2, 2] * qz
+            axis = face // 2
+            sign = 1.0 if face % 2 == 1 else -1.0
+            if surf < N_ROOM_FACES:  # seen from inside the room: the normal faces inwards
+                for a in range(3):
+                    normal_out[r, a] = -sign if a == axis else 0.0
+            else:  # outward normal of the box face, rotated to the world
+                for a in range(3):
+                    normal_out[r, a] = box_R[b, a, axis] * sign
+            if axis == 0:
+                st_out[r, 0], st_out[r, 1] = local1, local2
+            elif axis == 1:
+                st_out[r, 0], st_out[r, 1] = local0, local2
+            else:
+                st_out[r, 0], st_out[r, 1] = local0, local1
 
 
 def cast_rays(scene: Scene, origin: np.ndarray, dirs: np.ndarray) -> Hits:
@@ -216,28 +218,55 @@ def cast_rays(scene: Scene, origin: np.ndarray, dirs: np.ndarray) -> Hits:
     return Hits(t, surface, o + t[:, None] * dirs, normal, st)  # o broadcasts when shared
 
 
-def shade(scene: Scene, hits: Hits, footprint_m: np.ndarray) -> np.ndarray:
-    """(N,3) float32 linear RGB in [0, 1] of the hit points: texture x tint x Lambertian light."""
+@njit(cache=True, parallel=True)
+def _shade_kernel(surface, t_hit, dirs, point, normal, st, focal_px, surf_mat, mat_tex, mat_tile,
+                  mat_tint, mat_off, data, offset, height, width, levels, light_pos, ambient, r0,
+                  out) -> None:
+    n = surface.shape[0]
+    bias = 2.0**MIP_BIAS
+    for chunk in prange((n + CHUNK - 1) // CHUNK):  # parallel over independent rays
+        rgb = np.empty(3)
+        tmp = np.empty(3)
+        for r in range(chunk * CHUNK, min(n, (chunk + 1) * CHUNK)):
+            m = surf_mat[surface[r]]
+            tile = mat_tile[m]
+            ray_len = np.sqrt(dirs[r, 0] ** 2 + dirs[r, 1] ** 2 + dirs[r, 2] ** 2)
+            cos_inc = abs(normal[r, 0] * dirs[r, 0] + normal[r, 1] * dirs[r, 1]
+                          + normal[r, 2] * dirs[r, 2]) / ray_len
+            # footprint of one pixel on the surface: distance / focal, stretched by obliquity
+            footprint = t_hit[r] * ray_len / focal_px / max(cos_inc, 0.05) ** OBLIQUE_EXP * bias
+            trilinear(data, offset, height, width, levels, mat_tex[m], (st[r, 0] + mat_off[m, 0]) / tile,
+                      (st[r, 1] + mat_off[m, 1]) / tile, footprint / tile, rgb, tmp)
+            lx = light_pos[0] - point[r, 0]
+            ly = light_pos[1] - point[r, 1]
+            lz = light_pos[2] - point[r, 2]
+            dist = max(np.sqrt(lx * lx + ly * ly + lz * lz), 1e-9)
+            lambert = (normal[r, 0] * lx + normal[r, 1] * ly + normal[r, 2] * lz) / dist
+            lambert = min(max(lambert, 0.0), 1.0)
+            light = ambient + (1.0 - ambient) * 1.6 * lambert * r0 * r0 / (r0 * r0 + dist * dist)
+            light = min(max(light, 0.0), 1.0)
+            for c in range(3):
+                out[r, c] = rgb[c] * mat_tint[m, c] * light
+
+
+def shade(scene: Scene, hits: Hits, dirs: np.ndarray, focal_px: float) -> np.ndarray:
+    """(N,3) float32 RGB in [0, 1] of the hits of rays ``dirs`` (N,3) from a pinhole of focal
+    length ``focal_px``: mip-mapped texture x tint x Lambertian point light (ambient floor)."""
     names = tuple(sorted({m.texture for m in scene.materials}))
     atlas = pack_textures(names)
     mats = scene.materials
-    mat_tex = np.array([names.index(m.texture) for m in mats], np.int64)
-    mat_tile = np.array([m.tile_m for m in mats])
-    mat_tint = np.array([m.tint for m in mats], np.float32)
-    mat_off = np.array([m.offset_m for m in mats])
     surf_mat = np.array(list(scene.room_materials) + [b.material for b in scene.boxes for _ in range(6)],
                         np.int64)
-    m = surf_mat[hits.surface]
-    tile = mat_tile[m]
-    rgb = sample(atlas, mat_tex[m], (hits.st_m[:, 0] + mat_off[m, 0]) / tile,
-                 (hits.st_m[:, 1] + mat_off[m, 1]) / tile, footprint_m / tile) * mat_tint[m]
-    to_light = np.asarray(scene.light_pos) - hits.point
-    dist = np.linalg.norm(to_light, axis=1)
-    lambert = np.clip(np.einsum("ij,ij->i", hits.normal, to_light) / np.maximum(dist, 1e-9), 0.0, 1.0)
     r0 = 0.5 * float(np.linalg.norm(np.subtract(scene.room_max, scene.room_min)))
-    falloff = r0**2 / (r0**2 + dist**2)
-    light = scene.ambient + (1.0 - scene.ambient) * 1.6 * lambert * falloff
-    return rgb * np.clip(light, 0.0, 1.0).astype(np.float32)[:, None]
+    out = np.empty((len(hits.t), 3), np.float64)
+    _shade_kernel(hits.surface, hits.t, np.ascontiguousarray(dirs, np.float64), hits.point, hits.normal,
+                  hits.st_m, float(focal_px), surf_mat,
+                  np.array([names.index(m.texture) for m in mats], np.int64),
+                  np.array([m.tile_m for m in mats]), np.array([m.tint for m in mats]),
+                  np.array([m.offset_m for m in mats]), atlas.data, atlas.offset, atlas.height,
+                  atlas.width, atlas.levels, np.asarray(scene.light_pos, np.float64),
+                  float(scene.ambient), r0, out)
+    return out.astype(np.float32)
 
 
 def pixel_rays(K: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -250,13 +279,10 @@ def pixel_rays(K: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
 def _render_rays(scene: Scene, T_world_cam: np.ndarray, rays_cam: np.ndarray, focal_px: float,
                  ) -> tuple[np.ndarray, Hits]:
     R, o = T_world_cam[:3, :3], T_world_cam[:3, 3]
-    dirs = rays_cam @ R.T
+    # rotate without BLAS: a (N,3)@(3,3) matmul goes through threaded GEMM, several times slower
+    dirs = rays_cam[:, 0:1] * R[:, 0] + rays_cam[:, 1:2] * R[:, 1] + rays_cam[:, 2:3] * R[:, 2]
     hits = cast_rays(scene, o, dirs)
-    ray_len = np.linalg.norm(dirs, axis=1)
-    cos_inc = np.abs(np.einsum("ij,ij->i", hits.normal, dirs)) / ray_len
-    # footprint of one pixel on the surface: distance / focal, stretched by obliquity
-    footprint = hits.t * ray_len / focal_px / np.maximum(cos_inc, 0.05) ** OBLIQUE_EXP * 2.0**MIP_BIAS
-    return shade(scene, hits, footprint), hits
+    return shade(scene, hits, dirs, focal_px), hits
 
 
 def render_view(scene: Scene, T_world_cam: np.ndarray, K: np.ndarray, width: int, height: int,

@@ -15,7 +15,7 @@ from functools import lru_cache
 
 import cv2
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 # name -> (skimage.data function, kind). "plain" textures are the photograph blurred and reduced to
 # a faint low-contrast variation: nearly textureless surfaces that starve a feature tracker.
@@ -40,6 +40,7 @@ PHOTOS = {
 PLAIN = ("plain_moon", "plain_cell")
 TEXTURE_NAMES = tuple(PHOTOS) + PLAIN
 PLAIN_CONTRAST = 0.03
+CHUNK = 4096  # samples per parallel work item
 MAX_SIDE = 512
 
 
@@ -155,27 +156,39 @@ def _bilinear(data: np.ndarray, off: int, h: int, w: int, x: float, y: float, ou
 
 
 @njit(cache=True)
-def _sample_kernel(tex_id, s, t, footprint, data, offset, height, width, levels, out) -> None:
-    a = np.empty(3)
-    b = np.empty(3)
-    for i in range(tex_id.shape[0]):
-        k = tex_id[i]
-        w0 = width[k, 0]
-        h0 = height[k, 0]
-        level = np.log2(max(footprint[i] * w0, 1.0))
-        level = min(level, levels[k] - 1.0)
-        lo = int(np.floor(level))
-        frac = level - lo
-        _bilinear(data, offset[k, lo], height[k, lo], width[k, lo], s[i] * width[k, lo],
-                  t[i] * w0 * height[k, lo] / h0, a)
-        if frac > 0 and lo + 1 < levels[k]:
-            hi = lo + 1
-            _bilinear(data, offset[k, hi], height[k, hi], width[k, hi], s[i] * width[k, hi],
-                      t[i] * w0 * height[k, hi] / h0, b)
-            for c in range(3):
-                a[c] = a[c] * (1 - frac) + b[c] * frac
+def trilinear(data, offset, height, width, levels, k: int, s: float, t: float, footprint: float,
+              out: np.ndarray, tmp: np.ndarray) -> None:
+    """One trilinear sample of atlas texture k into ``out`` (3,) (``tmp`` (3,) is scratch).
+
+    s, t and footprint are in units of the texture's width; the mip level is log2 of the footprint
+    in level-0 texels (pyrDown's rounded-up sizes honoured exactly).
+    """
+    w0 = width[k, 0]
+    h0 = height[k, 0]
+    level = np.log2(max(footprint * w0, 1.0))
+    level = min(level, levels[k] - 1.0)
+    lo = int(np.floor(level))
+    frac = level - lo
+    _bilinear(data, offset[k, lo], height[k, lo], width[k, lo], s * width[k, lo],
+              t * w0 * height[k, lo] / h0, out)
+    if frac > 0 and lo + 1 < levels[k]:
+        hi = lo + 1
+        _bilinear(data, offset[k, hi], height[k, hi], width[k, hi], s * width[k, hi],
+                  t * w0 * height[k, hi] / h0, tmp)
         for c in range(3):
-            out[i, c] = a[c]
+            out[c] = out[c] * (1 - frac) + tmp[c] * frac
+
+
+@njit(cache=True, parallel=True)
+def _sample_kernel(tex_id, s, t, footprint, data, offset, height, width, levels, out) -> None:
+    n = tex_id.shape[0]
+    for chunk in prange((n + CHUNK - 1) // CHUNK):  # parallel over independent samples
+        a = np.empty(3)
+        b = np.empty(3)
+        for i in range(chunk * CHUNK, min(n, (chunk + 1) * CHUNK)):
+            trilinear(data, offset, height, width, levels, tex_id[i], s[i], t[i], footprint[i], a, b)
+            for c in range(3):
+                out[i, c] = a[c]
 
 
 def sample(atlas: Atlas, tex_id: np.ndarray, s: np.ndarray, t: np.ndarray,
