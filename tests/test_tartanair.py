@@ -11,7 +11,7 @@ import cv2
 
 from vo_data import tartanair as ta
 from vo_data.errors import UserError
-from vo_data.geometry import ned_body_to_opencv, relative_pose
+from vo_data.geometry import ned_body_to_opencv, opencv_to_ned_body, relative_pose
 
 
 # ----------------------------------------------------------------------------- round trips
@@ -130,6 +130,22 @@ def test_pose_file_to_opencv_hand_computed(tmp_path):
     np.testing.assert_allclose(T[2, :3, :3] @ [0, 0, 1], [0, 0, -1], atol=1e-12)
     np.testing.assert_allclose(T[2, :3, :3] @ [0, 1, 0], [1, 0, 0], atol=1e-12)
     np.testing.assert_allclose(T[2, :3, :3] @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+
+
+def test_opencv_pose_written_as_ned_line_hand_computed(tmp_path):
+    # A camera at (1, 2, 3) looking east (optical axis +y), right = south (-x), image down = down
+    # (+z) is the NED body yawed +90 degrees: the pose line must be "1 2 3 0 0 s s" (up to sign).
+    T_world_cam = np.eye(4)
+    T_world_cam[:3, :3] = np.column_stack([[-1, 0, 0], [0, 0, 1], [0, 1, 0]])  # columns: cam x, y, z
+    T_world_cam[:3, 3] = [1, 2, 3]
+    p = tmp_path / "pose_lcam_front.txt"
+    ta.write_poses(p, opencv_to_ned_body(T_world_cam)[None])
+    vals = np.array(p.read_text().split(), float)
+    np.testing.assert_allclose(vals[:3], [1, 2, 3])
+    s = np.sqrt(0.5)
+    q = vals[3:] * np.sign(vals[6])
+    np.testing.assert_allclose(q, [0, 0, s, s], atol=1e-12)
+    np.testing.assert_allclose(ned_body_to_opencv(ta.read_poses(p))[0], T_world_cam, atol=1e-12)
 
 
 def test_relative_motion_from_pose_file_hand_computed(tmp_path):
