@@ -163,7 +163,7 @@ def main() -> None:
     import logging
 
     t = time.perf_counter()
-    cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+    cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
                            silence_logs=logging.ERROR)
     client = Client(cluster)
     client.run(lambda: __import__("vo_data.stages.convert"))  # worker imports outside the timing

@@ -145,7 +145,7 @@ def test_two_workers_and_a_scheduler_write_the_same_bytes(tmp_path, monkeypatch,
     report = convert(raw, tmp_path / "two.zarr", ConvertConfig(chunk_frames=2), workers=2, show_progress=False)
     assert report.count("converted") == 3
     assert tree_bytes(tmp_path / "one.zarr") == tree_bytes(tmp_path / "two.zarr")
-    with LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None) as cluster:
+    with LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=":0") as cluster:
         code, out, _ = run_cli(monkeypatch, capsys, "convert", raw, tmp_path / "sched.zarr", "--chunk-frames", "2",
                                "--scheduler", cluster.scheduler_address)
     assert code == 0 and "3 converted" in out

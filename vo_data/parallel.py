@@ -107,6 +107,8 @@ def run_tasks(
         with client:
             return _run_client(client, fn, tasks, on_done)
     n = min(workers, len(tasks))
-    with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+    # ":0": the scheduler's HTTP server on a free port (the default 8787 may be taken, and distributed
+    # then warns on stderr)
+    with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
                       silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
         return _run_client(client, fn, tasks, on_done)
