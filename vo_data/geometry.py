@@ -115,8 +115,14 @@ def unproject(depth_m: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 
 def transform_points(T_b_a: np.ndarray, points_a: np.ndarray) -> np.ndarray:
-    """Apply (4,4) ``T_b_a`` to (...,3) points in frame a."""
-    return points_a @ T_b_a[:3, :3].T + T_b_a[:3, 3]
+    """Apply (4,4) ``T_b_a`` to (...,3) points in frame a.
+
+    Written out per component: a (...,3) @ (3,3) product goes through threaded BLAS, which is
+    several times slower than this on a loaded machine for image-sized point sets.
+    """
+    R, t = T_b_a[:3, :3], T_b_a[:3, 3]
+    x, y, z = points_a[..., 0], points_a[..., 1], points_a[..., 2]
+    return np.stack([R[i, 0] * x + R[i, 1] * y + R[i, 2] * z + t[i] for i in range(3)], axis=-1)
 
 
 def project(points_cam: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
