@@ -23,6 +23,8 @@ RAW = DEMO / "raw"
 SIZE = 128
 FRAMES = 60
 SEED = 0
+RATES = (10, 20, 40)
+TEST_TRAJ = "DemoTest/Data_easy/P000"
 
 
 def store(rate_hz: int) -> Path:
@@ -42,6 +44,16 @@ def steps() -> list[tuple[str, list[str]]]:
         ("Ingest raw trajectories into a chunked Zarr store (10 Hz)",
          ["vo-data", "convert", str(RAW), s10, "--workers", "2"]),
         ("Store summary", ["vo-data", "info", s10]),
+        *[(f"Re-render at {r} Hz (spline/slerp poses, depth warp of both neighbours, blend)",
+           ["vo-data", "upsample", s10, str(store(r)), "--rate-hz", str(r), "--workers", "2"])
+          for r in (20, 40)],
+        *[(f"Regime streams nominal / blur / blur_noise at {r} Hz",
+           ["vo-data", "augment", str(store(r)), "--regime", "all", "--seed", str(SEED), "--workers", "2"])
+          for r in RATES],
+        *[(f"Frontend at fixed OpenVINS parameters, {regime} regime, 20 Hz",
+           ["vo-rl", "track", str(store(20)), "--trajectory", TEST_TRAJ, "--regime", regime,
+            "--fast-threshold", "20", "--patch-size", "15", "--ransac-px", "2.0"])
+          for regime in ("nominal", "blur", "blur_noise")],
     ]
 
 
