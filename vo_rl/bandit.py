@@ -159,7 +159,7 @@ class PatchSizeBandit(gym.Env):
     def _frontend(self, ref: TrajRef):
         key = ref.K
         if key not in self._frontends:
-            from vo_rl.frontend.tracker import KLTFrontend
+            from vo_rl.frontend import KLTFrontend
 
             self._frontends[key] = KLTFrontend(self.cfg.frontend, np.asarray(ref.K, dtype=np.float64))
         return self._frontends[key]

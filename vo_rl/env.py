@@ -185,7 +185,7 @@ class FrontendEnv(gym.Env):
     def _new_frontend(self, ref: TrajRef) -> None:
         key = (ref.K, ref.width, ref.height)
         if self._frontend is None or self._frontend_key != key:
-            from vo_rl.frontend.tracker import KLTFrontend
+            from vo_rl.frontend import KLTFrontend
 
             self._frontend = KLTFrontend(self.cfg.frontend, np.asarray(ref.K, dtype=np.float64))
             self._frontend_key = key
