@@ -121,7 +121,7 @@ def test_pso_on_fixture_data_improves_the_training_reward(tmp_path):
         "env": {"loader": {"schedule": {"min_hold": 3, "max_hold": 6}}}}}))
     out = tmp_path / "pso.yaml"
     proc = subprocess.run([sys.executable, "-m", "vo_rl.cli", "pso", "--data", store, "--config", str(cfg),
-                           "--out", str(out), "--budget", "30", "--particles", "6", "--workers", "2",
+                           "--out", str(out), "--budget", "30", "--particles", "6", "--workers", "1",
                            "--seed", "0", "--s", "3", "--quiet"], capture_output=True, text=True,
                           timeout=600)
     assert proc.returncode == 0, proc.stderr

@@ -76,9 +76,11 @@ def plot_parameters(records_by_method: Mapping[str, Sequence[Mapping[str, Any]]]
     from matplotlib.patches import Patch
 
     handles += [Patch(color=c, label=k, ec="0.6") for k, c in REGIME_COLOURS.items()]
-    axes[0].legend(handles=handles, ncol=min(len(handles), 6), fontsize=8, loc="upper right")
+    # Above the panels, so no curve is hidden behind it.
+    axes[0].legend(handles=handles, ncol=min(len(handles), 6), fontsize=8, loc="lower left",
+                   bbox_to_anchor=(0.0, 1.02), frameon=False)
     if title:
-        axes[0].set_title(title)
+        fig.suptitle(title)
     out = _save(fig, path)
     plt.close(fig)
     return out

@@ -186,7 +186,8 @@ def _fmt(v: float | None, column: str) -> str:
 def _cell(row: TableRow, column: str, bold: bool) -> str:
     text = _fmt(row.mean[column], column)
     if row.std.get(column) is not None:
-        text += f" ± {_fmt(row.std[column], column if column not in COUNT_COLUMNS else '')}"
+        sd = row.std[column]
+        text += f" ± {sd:.1f}" if column in COUNT_COLUMNS else f" ± {_fmt(sd, column)}"
     return f"**{text}**" if bold else text
 
 
