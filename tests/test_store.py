@@ -112,6 +112,10 @@ def test_write_frames_whole_chunks_and_exact_dtype(tmp_path):
         store.write_frames(g["depth_m"], 0, np.zeros((2, 6, 7), np.float32))
     store.write_frames(g["rgb"], 4, np.ones((1, 6, 8, 3), np.uint8))  # the short last chunk
     assert g["rgb"][4].min() == 1
+    # an all-zero chunk is stored too (reopened array: zarr's runtime config is not persisted)
+    store.write_frames(store.open_store(str(tmp_path / "s.zarr"), "r+")[KEY]["flow_mask"], 0,
+                       np.zeros((2, 6, 8), np.uint8))
+    assert (tmp_path / "s.zarr" / KEY / "flow_mask" / "c" / "0" / "0" / "0").is_file()
 
 
 def test_missing_attrs_rejected(tmp_path):

@@ -296,9 +296,6 @@ def _create_array(group: zarr.Group, name: str, shape: tuple[int, ...], dtype: A
     return parent.create_array(
         leaf, shape=shape, dtype=dtype, chunks=chunks, compressors=codecs_for(name, dtype),
         fill_value=0, attributes=_json_clean(dict(attrs or {})), overwrite=True,
-        # every chunk is stored, even all-zero ones: a missing chunk then always means damage
-        # (validate checks), and zarr skips a full pass over each chunk comparing it to the fill
-        config={"write_empty_chunks": True},
     )
 
 
@@ -414,7 +411,10 @@ def write_frames(arr: zarr.Array, start: int, data: np.ndarray) -> None:
     if start % c or (stop % c and stop != n):
         raise ValueError(f"{name}: frames {start}..{stop} do not cover whole chunks of {c} frames")
     if data.shape[0]:
-        arr[start:stop] = data
+        # every chunk is stored, even an all-zero one (the runtime config is not persisted, so
+        # it is set here, on each write): a missing chunk then always means damage, and zarr skips
+        # a full pass over each chunk comparing it to the fill value
+        arr.with_config({"write_empty_chunks": True})[start:stop] = data
 
 
 def iter_chunk_ranges(frames: int, chunk_frames: int) -> Iterable[tuple[int, int]]:
