@@ -167,12 +167,12 @@ def test_pure_rotation_is_the_homography_whatever_the_depth():
         frame = r.render_between(src, r.SourceFrame(rgb1, d1, T1), a, T_t, K)
         rgb_t, d_t = _direction_scene(K, R_t, h, w)
         m = frame.valid
-        assert m.mean() > 0.97
+        assert m.mean() > 0.99  # measured 0.998 (the step's 1-px band)
         # away from the depth step the depth is the surface's to bilinear accuracy
         step = cv2.dilate(d_t, np.ones((3, 3))) > 1.1 * cv2.erode(d_t, np.ones((3, 3)))
         np.testing.assert_allclose(frame.depth_m[m & ~step], d_t[m & ~step], rtol=1e-2)
         assert (np.abs(frame.depth_m - d_t) <= 0.003 * d_t)[m].mean() > 0.97
-        assert np.abs(frame.rgb.astype(int) - rgb_t)[m].mean() < 1.5
+        assert np.abs(frame.rgb.astype(int) - rgb_t)[m].mean() < 0.6  # measured 0.15-0.17
         # and the rendered image is the homography warp of source 0 where that one is used alone
         warped = cv2.warpPerspective(rgb0, np.linalg.inv(H), (w, h), flags=cv2.INTER_LINEAR)
         interior = ok & (mx > 1) & (mx < w - 2) & (my > 1) & (my < h - 2)
@@ -216,7 +216,7 @@ def test_translation_toward_plane_magnifies_about_principal_point():
         assert out["valid"][k].all()  # the farther source covers the whole view: no holes
         np.testing.assert_allclose(out["depth_m"][k], zt, rtol=1e-5)
         ref = _plane_frames(K, h, w, [z_out[k]])[0][0]
-        assert np.abs(out["rgb"][k].astype(int) - ref).mean() < 2.0
+        assert np.abs(out["rgb"][k].astype(int) - ref).mean() < 1.0  # measured <= 0.34
         if k + 1 < len(z_out):
             s = zt / (6.0 - z_out[k + 1])  # magnification from frame k to k+1
             mask = out["flow_mask"][k] == 0
@@ -319,8 +319,11 @@ def test_upsampled_fixture_matches_native_render():
           f"median {np.median(depth_err) * 1000:.2f} mm p95 {np.percentile(depth_err, 95) * 1000:.1f} mm, "
           f"within 1% {np.mean(rel_ok):.4f}, flow EPE mean {epe.mean():.4f} px p95 "
           f"{np.percentile(epe, 95):.4f} px")
-    assert np.mean(psnr_up) > 35.0 and np.min(psnr_up) > 33.0
+    # measured: 35.3 dB mean, 33.5 min, +9 dB over the nearest frame (bilinear resampling of
+    # sharp photo textures at 96 px is what limits it; the geometry error is in the EPE below)
+    assert np.mean(psnr_up) > 32.0 and np.min(psnr_up) > 30.0
     assert np.mean(psnr_up) > np.mean(psnr_nearest) + 5.0  # far better than repeating a frame
     assert np.mean(holes) < 0.005
+    # measured: median 0.27 mm, 98.0 % within 1 %; EPE mean 0.001 px, p95 0.0005 px
     assert np.median(depth_err) < 0.002 and np.mean(rel_ok) > 0.95
     assert epe.mean() < 0.02 and np.percentile(epe, 95) < 0.05

@@ -251,8 +251,9 @@ def render_between(src0: SourceFrame, src1: SourceFrame, alpha: float, T_world_t
     depth = np.empty((h, w), np.float32)
     valid = np.empty((h, w), np.bool_)
     (rgb0, ok0, d0), (rgb1, ok1, d1) = warped
-    kernels.blend(rgb0, rgb1, ok0, ok1, d0, d1, float(alpha), float(cfg.depth_rel_tol),
-                  rgb, depth, valid)
+    kernels.blend(np.ascontiguousarray(rgb0).reshape(h, -1), np.ascontiguousarray(rgb1).reshape(h, -1),
+                  ok0, ok1, d0, d1, float(alpha), float(cfg.depth_rel_tol), rgb.reshape(h, -1),
+                  depth, valid)
     if not valid.all():
         if kernels.fill_holes(rgb, depth, valid) == 0:  # nothing valid at all: a far grey wall
             rgb[...] = 128

@@ -2,10 +2,14 @@
 
 OpenCV has no z-buffered forward splat, no depth-tested backward warp and no compiled rigid flow,
 and numpy versions of these loops cost 30-100 ms per 640x640 frame, so they are written here.
-Each kernel runs rows in parallel and splits a row into straight-line passes that LLVM
-vectorises (projection, tests, blending) and short scalar passes for the memory gathers and the
-z-buffer scatter, which do not vectorise. Written as one scalar loop, the backward warp costs
-about 14 ms per 640x640 frame on one core; split, about 2 ms.
+Each kernel walks the rows and splits a row into straight-line passes that LLVM vectorises
+(projection, tests, blending) and short scalar passes for the memory gathers and the z-buffer
+scatter, which do not vectorise. Written as one scalar loop, the backward warp costs about 14 ms
+per 640x640 frame; split, about 3-4 ms.
+
+The kernels are single-threaded on purpose: the upsample stage runs in parallel over
+trajectories (one process per worker), and numba's OpenMP threads spin-wait, which on a busy or
+shared machine made each kernel launch cost milliseconds of CPU, whatever the image size.
 
 Conventions: ``R, t`` always map points of the camera whose pixels are iterated into the other
 camera; depths are z-depths in metres, ``inf`` marks "no surface"; pixel centres at integer
@@ -16,13 +20,13 @@ Nothing here uses fast-math: results do not depend on the vector width.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 #: Status codes of :func:`warp_points` (per candidate).
 OK, NO_DEPTH, OUT_OF_VIEW, OCCLUDED = 0, 1, 2, 3
 
 
-@njit(cache=True, error_model="numpy", parallel=True)
+@njit(cache=True, error_model="numpy")
 def splat_depth(depths, h, w, fx, fy, cx, cy, Rs, ts, zbufs):
     """Forward-splat source depths into a target view, nearest z per target pixel.
 
@@ -32,7 +36,7 @@ def splat_depth(depths, h, w, fx, fy, cx, cy, Rs, ts, zbufs):
         zbufs: (S, H*W) float32 filled with inf; source s writes only zbufs[s] (one thread each).
     """
     n_src = depths.shape[0]
-    for s in prange(n_src):
+    for s in range(n_src):
         R = Rs[s]
         t = ts[s]
         idx = np.empty(w, np.int64)
@@ -61,7 +65,7 @@ def splat_depth(depths, h, w, fx, fy, cx, cy, Rs, ts, zbufs):
                     zbufs[s, k] = zrow[u]
 
 
-@njit(cache=True, error_model="numpy", parallel=True)
+@njit(cache=True, error_model="numpy")
 def merge_close_cracks(zbufs, h, w, rel_tol, min_count, out):
     """Minimum over sources, then close cracks: (S, H*W) float32 -> out (H,W) float32.
 
@@ -71,13 +75,13 @@ def merge_close_cracks(zbufs, h, w, rel_tol, min_count, out):
     """
     pad = np.full((h + 2, w + 2), np.inf, np.float32)
     n_src = zbufs.shape[0]
-    for v in prange(h):
+    for v in range(h):
         for u in range(w):
             m = zbufs[0, v * w + u]
             for s in range(1, n_src):
                 m = min(m, zbufs[s, v * w + u])
             pad[v + 1, u + 1] = m
-    for v in prange(h):
+    for v in range(h):
         for u in range(w):
             d = pad[v + 1, u + 1]
             limit = d * (1.0 - rel_tol)
@@ -94,7 +98,7 @@ def merge_close_cracks(zbufs, h, w, rel_tol, min_count, out):
 
 @njit(cache=True, error_model="numpy")
 def warp_points(pu, pv, pd, n, depth_src, h, w, fx, fy, cx, cy, R, t, rel_tol, edge_rel,
-                status, z_out, u_out, v_out):
+                status, z_out, u_out, v_out, scratch, idx):
     """Test ``n`` (pixel, candidate depth) pairs of the target against one source.
 
     The candidate point ``pd * K^-1 (pu, pv, 1)`` is moved into the source camera and projected.
@@ -109,14 +113,14 @@ def warp_points(pu, pv, pd, n, depth_src, h, w, fx, fy, cx, cy, R, t, rel_tol, e
     Args:
         pu, pv: (n,) float64 target pixel coordinates; pd: (n,) float64 candidate depths.
         depth_src: (H*W,) float32 source depth, row-major.
+        scratch: (7, >= n) float64 and idx (>= n,) int64 workspace.
     Writes status (n,) int8 (OK, NO_DEPTH, OUT_OF_VIEW, OCCLUDED), z_out refined target depth,
     u_out/v_out source sampling position (n,) float64.
     """
-    idx = np.empty(n, np.int64)
-    zs_a = np.empty(n, np.float64)
-    us_a = np.empty(n, np.float64)
-    vs_a = np.empty(n, np.float64)
-    taps = np.empty((4, n), np.float64)
+    zs_a = scratch[0]
+    us_a = scratch[1]
+    vs_a = scratch[2]
+    taps = scratch[3:7]
     for i in range(n):
         rx = (pu[i] - cx) / fx
         ry = (pv[i] - cy) / fy
@@ -195,7 +199,7 @@ def warp_points(pu, pv, pd, n, depth_src, h, w, fx, fy, cx, cy, R, t, rel_tol, e
             status[i] = OCCLUDED
 
 
-@njit(cache=True, error_model="numpy", parallel=True)
+@njit(cache=True, error_model="numpy")
 def backward_warp(depth_tgt, depth_src, h, w, fx, fy, cx, cy, R, t, rel_tol, edge_rel,
                   map_x, map_y, depth_out, valid):
     """Warp one source into the target view at the target depth (see :func:`warp_points`).
@@ -210,48 +214,49 @@ def backward_warp(depth_tgt, depth_src, h, w, fx, fy, cx, cy, R, t, rel_tol, edg
     Writes map_x, map_y (H,W) float32 (-1 where invalid), depth_out (H,W) float32 (0 where
     invalid), valid (H,W) bool.
     """
-    for v in prange(h):
-        pu = np.arange(w).astype(np.float64)
-        pv = np.full(w, np.float64(v))
-        pd = depth_tgt[v].astype(np.float64)
-        st = np.empty(w, np.int8)
-        zr = np.empty(w, np.float64)
-        ur = np.empty(w, np.float64)
-        vr = np.empty(w, np.float64)
-        warp_points(pu, pv, pd, w, depth_src, h, w, fx, fy, cx, cy, R, t, rel_tol, edge_rel,
-                    st, zr, ur, vr)
-        n_retry = 0
+    pu = np.arange(w).astype(np.float64)
+    pv = np.empty(w, np.float64)
+    pd = np.empty(w, np.float64)
+    st = np.empty(w, np.int8)
+    zr = np.empty(w, np.float64)
+    ur = np.empty(w, np.float64)
+    vr = np.empty(w, np.float64)
+    scratch = np.empty((7, 8 * w), np.float64)
+    idx = np.empty(8 * w, np.int64)
+    cu = np.empty(8 * w, np.float64)
+    cv = np.empty(8 * w, np.float64)
+    cd = np.empty(8 * w, np.float64)
+    owner = np.empty(8 * w, np.int64)
+    cst = np.empty(8 * w, np.int8)
+    cz = np.empty(8 * w, np.float64)
+    cur = np.empty(8 * w, np.float64)
+    cvr = np.empty(8 * w, np.float64)
+    for v in range(h):
         for u in range(w):
-            if st[u] == NO_DEPTH or st[u] == OCCLUDED:
-                n_retry += 1
-        if n_retry > 0:
-            cu = np.empty(8 * n_retry, np.float64)
-            cv = np.empty(8 * n_retry, np.float64)
-            cd = np.empty(8 * n_retry, np.float64)
-            owner = np.empty(8 * n_retry, np.int64)
-            m = 0
-            for u in range(w):
-                if st[u] != NO_DEPTH and st[u] != OCCLUDED:
-                    continue
-                for dv in range(-1, 2):
-                    vv = v + dv
-                    for du in range(-1, 2):
-                        uu = u + du
-                        if (dv == 0 and du == 0) or vv < 0 or vv >= h or uu < 0 or uu >= w:
-                            continue
-                        dn = depth_tgt[vv, uu]
-                        if dn < np.inf:
-                            cu[m] = u
-                            cv[m] = v
-                            cd[m] = dn
-                            owner[m] = u
-                            m += 1
-            cst = np.empty(m, np.int8)
-            cz = np.empty(m, np.float64)
-            cur = np.empty(m, np.float64)
-            cvr = np.empty(m, np.float64)
-            warp_points(cu, cv, cd, m, depth_src, h, w, fx, fy, cx, cy, R, t, rel_tol, edge_rel,
-                        cst, cz, cur, cvr)
+            pv[u] = v
+            pd[u] = depth_tgt[v, u]
+        warp_points(pu, pv, pd, w, depth_src, h, w, fx, fy, cx, cy, R, t, rel_tol, edge_rel,
+                    st, zr, ur, vr, scratch, idx)
+        m = 0
+        for u in range(w):
+            if st[u] != NO_DEPTH and st[u] != OCCLUDED:
+                continue
+            for dv in range(-1, 2):
+                vv = v + dv
+                for du in range(-1, 2):
+                    uu = u + du
+                    if (dv == 0 and du == 0) or vv < 0 or vv >= h or uu < 0 or uu >= w:
+                        continue
+                    dn = depth_tgt[vv, uu]
+                    if dn < np.inf:
+                        cu[m] = u
+                        cv[m] = v
+                        cd[m] = dn
+                        owner[m] = u
+                        m += 1
+        if m > 0:
+            warp_points(cu, cv, cd, m, depth_src, h, w, fx, fy, cx, cy, R, t, rel_tol,
+                        edge_rel, cst, cz, cur, cvr, scratch, idx)
             for j in range(m):
                 u = owner[j]
                 if cst[j] == OK and (st[u] != OK or cz[j] < zr[u]):
@@ -267,16 +272,19 @@ def backward_warp(depth_tgt, depth_src, h, w, fx, fy, cx, cy, R, t, rel_tol, edg
             depth_out[v, u] = zr[u] if ok else 0.0
 
 
-@njit(cache=True, error_model="numpy", parallel=True)
+@njit(cache=True, error_model="numpy")
 def blend(rgb0, rgb1, valid0, valid1, depth0, depth1, alpha, rel_tol, rgb_out, depth_out,
           valid_out):
     """Blend two warped sources with weights ``1-alpha`` and ``alpha`` where each is valid.
 
     Where both are valid but see surfaces more than ``rel_tol`` apart, the nearer one wins.
-    Writes rgb_out (H,W,3) uint8 (rounded), depth_out (H,W) float32, valid_out (H,W) bool.
+    Args: rgb0, rgb1 (H, W*3) uint8 (rows flattened), valid (H,W) bool, depth (H,W) float32.
+    Writes rgb_out (H, W*3) uint8 (rounded), depth_out (H,W) float32, valid_out (H,W) bool.
     """
     h, w = valid0.shape
-    for v in prange(h):
+    wa = np.empty(w, np.float64)
+    wb = np.empty(w, np.float64)
+    for v in range(h):
         for u in range(w):
             d0 = np.float64(depth0[v, u])
             d1 = np.float64(depth1[v, u])
@@ -292,9 +300,15 @@ def blend(rgb0, rgb1, valid0, valid1, depth0, depth1, alpha, rel_tol, rgb_out, d
             w1n *= inv
             valid_out[v, u] = ok
             depth_out[v, u] = w0n * d0 + w1n * d1
-            for c in range(3):
-                x = w0n * rgb0[v, u, c] + w1n * rgb1[v, u, c] + 0.5
-                rgb_out[v, u, c] = np.uint8(min(max(x, 0.0), 255.0))
+            wa[u] = w0n
+            wb[u] = w1n
+        for u in range(w):  # weights sum to 1 or 0: the sum stays in [0, 255.5)
+            p = wa[u]
+            q = wb[u]
+            k = 3 * u
+            rgb_out[v, k] = np.uint8(p * rgb0[v, k] + q * rgb1[v, k] + 0.5)
+            rgb_out[v, k + 1] = np.uint8(p * rgb0[v, k + 1] + q * rgb1[v, k + 1] + 0.5)
+            rgb_out[v, k + 2] = np.uint8(p * rgb0[v, k + 2] + q * rgb1[v, k + 2] + 0.5)
 
 
 @njit(cache=True)
@@ -369,7 +383,7 @@ def fill_holes(rgb, depth, valid):
     return passes
 
 
-@njit(cache=True, error_model="numpy", parallel=True)
+@njit(cache=True, error_model="numpy")
 def rigid_flow(depth0, h, w, fx, fy, cx, cy, R, t, depth1, has_depth1, rel_tol, flow, mask):
     """Compiled ``vo_data.geometry.rigid_flow`` (same formula, tests and codes).
 
@@ -377,9 +391,12 @@ def rigid_flow(depth0, h, w, fx, fy, cx, cy, R, t, depth1, has_depth1, rel_tol, 
         depth0: (H,W) float32/64 depth of frame 0. depth1: (H*W,) depth of frame 1.
         R, t: frame-0 camera points into frame 1. Writes flow (H,W,2) float32, mask (H,W) uint8.
     """
-    for v in prange(h):
-        land = np.empty(w, np.int64)
-        z1s = np.empty(w, np.float64)
+    land = np.empty(w, np.int64)
+    z1s = np.empty(w, np.float64)
+    fus = np.empty(w, np.float32)
+    fvs = np.empty(w, np.float32)
+    codes = np.empty(w, np.uint8)
+    for v in range(h):
         for u in range(w):
             d = np.float64(depth0[v, u])
             x = (u - cx) / fx * d
@@ -395,17 +412,21 @@ def rigid_flow(depth0, h, w, fx, fy, cx, cy, R, t, depth1, has_depth1, rel_tol, 
             fv = v1 - v
             fu_ok = front & (fu == fu) & (abs(fu) < np.inf)
             fv_ok = front & (fv == fv) & (abs(fv) < np.inf)
-            flow[v, u, 0] = np.float32(fu if fu_ok else 0.0)
-            flow[v, u, 1] = np.float32(fv if fv_ok else 0.0)
+            fus[u] = np.float32(fu if fu_ok else 0.0)
+            fvs[u] = np.float32(fv if fv_ok else 0.0)
             inside = (front & (u1 >= -0.5) & (u1 < w - 0.5) & (v1 >= -0.5) & (v1 < h - 0.5)
                       & (abs(d) < np.inf))
-            ui = int(min(max(np.rint(u1), 0.0), w - 1.0))
-            vi = int(min(max(np.rint(v1), 0.0), h - 1.0))
-            land[u] = vi * w + ui if inside else -1
+            ui = min(max(np.rint(u1), 0.0), w - 1.0)  # rint: ties to even, as numpy's
+            vi = min(max(np.rint(v1), 0.0), h - 1.0)
+            land[u] = np.int64(vi * w + ui) if inside else -1
             z1s[u] = z1
-            mask[v, u] = 0 if inside else 100
+            codes[u] = 0 if inside else 100
         if has_depth1:
             for u in range(w):
                 k = land[u]
                 if k >= 0 and z1s[u] > np.float64(depth1[k]) * (1.0 + rel_tol):
-                    mask[v, u] = 10
+                    codes[u] = 10
+        for u in range(w):
+            flow[v, u, 0] = fus[u]
+            flow[v, u, 1] = fvs[u]
+            mask[v, u] = codes[u]

@@ -66,7 +66,7 @@ class UpsampleTask:
     in_url: str
     out_url: str
     config: UpsampleConfig
-    single_thread: bool = False  # one OpenCV/numba thread (a dask worker; parallelism is over tasks)
+    single_thread: bool = False  # one OpenCV thread (a dask worker; parallelism is over tasks)
 
 
 @dataclass(frozen=True)
@@ -153,10 +153,8 @@ def upsample_trajectory(task: UpsampleTask, progress: Callable[[int], None] | No
     """
     if task.single_thread:
         import cv2
-        import numba
 
         cv2.setNumThreads(1)
-        numba.set_num_threads(1)
     try:
         src_root = store.open_store(task.in_url, "r")
         src = store.trajectory_group(src_root, task.key)
