@@ -192,25 +192,28 @@ def _write_trajectory(root, traj: RawTrajectory, cfg: ConvertConfig,
     store.write_frames(out["stamp_s"], 0, np.arange(t, dtype=np.float64) / float(cfg.rate_hz))
 
     c = cfg.chunk_frames
+    # one block of each modality, reused: memory is bounded by chunk_frames whatever T is, and no
+    # page faults on fresh buffers every block
+    rgb = np.empty((c, h, w, 3), np.uint8)
+    depth = np.empty((c, h, w), np.float32)
+    flow = np.empty((c, h, w, 2), np.float32)
+    mask = np.empty((c, h, w), np.uint8)
     for start, stop in store.iter_chunk_ranges(t, c):
-        rgb = np.empty((stop - start, h, w, 3), np.uint8)
-        depth = np.empty((stop - start, h, w), np.float32)
+        n = stop - start
         for j, i in enumerate(range(start, stop)):
             rgb[j] = read_rgb(rgb_paths[i], hw)
             depth[j] = read_depth(depth_paths[i], hw)
             _check_depth_finite(depth[j], depth_paths[i])
-        fstop = min(stop, t - 1)
-        if fstop > start:
-            flow = np.empty((fstop - start, h, w, 2), np.float32)
-            mask = np.empty((fstop - start, h, w), np.uint8)
-            for j, i in enumerate(range(start, fstop)):
-                flow[j], mask[j] = read_flow(flow_paths[i], hw)
-            store.write_frames(out["flow_px"], start, flow)
-            store.write_frames(out["flow_mask"], start, mask)
-        store.write_frames(out["rgb"], start, rgb)
-        store.write_frames(out["depth_m"], start, depth)
+        nf = min(stop, t - 1) - start
+        for j, i in enumerate(range(start, start + nf)):
+            flow[j], mask[j] = read_flow(flow_paths[i], hw)
+        if nf > 0:
+            store.write_frames(out["flow_px"], start, flow[:nf])
+            store.write_frames(out["flow_mask"], start, mask[:nf])
+        store.write_frames(out["rgb"], start, rgb[:n])
+        store.write_frames(out["depth_m"], start, depth[:n])
         if progress is not None:
-            progress(stop - start)
+            progress(n)
     store.append_stage(group, STAGE, stage_config(cfg), __version__)
     store.mark_complete(group)
     return t
