@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+import zarr
 
 from vo_data import __version__, store
 from vo_data.config import check_range, config_to_dict
@@ -167,12 +168,11 @@ def convert_trajectory(task: ConvertTask, progress: Callable[[int], None] | None
         return TrajectoryOutcome(traj.key, "failed", 0, str(e))
 
 
-def _write_trajectory(root, traj: RawTrajectory, cfg: ConvertConfig,
+def _write_trajectory(root: zarr.Group, traj: RawTrajectory, cfg: ConvertConfig,
                       progress: Callable[[int], None] | None) -> int:
     t = traj.validate()
     if t < 2:
-        raise UserError(f"{traj.path}: {t} frame(s); "
-                        "expected at least 2 (flow needs a pair)")
+        raise UserError(f"{traj.path}: {t} frame(s); expected at least 2 (flow needs a pair)")
     rgb_paths, depth_paths, flow_paths = traj.rgb_paths(), traj.depth_paths(), traj.flow_paths()
     hw = png_size(rgb_paths[0])
     _check_headers(rgb_paths, hw, "RGB image")
