@@ -108,7 +108,8 @@ def run_tasks(
             return _run_client(client, fn, tasks, on_done)
     n = min(workers, len(tasks))
     # ":0": the scheduler's HTTP server on a free port (the default 8787 may be taken, and distributed
-    # then warns on stderr)
+    # then warns on stderr). Logs at CRITICAL only: task failures come back through the futures,
+    # and a loaded machine otherwise prints heartbeat tracebacks while the cluster shuts down.
     with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
-                      silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+                      silence_logs=logging.CRITICAL) as cluster, Client(cluster) as client:
         return _run_client(client, fn, tasks, on_done)
