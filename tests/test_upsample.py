@@ -197,11 +197,11 @@ def test_two_workers_write_the_same_bytes(tmp_path):
 
 def test_memory_stays_bounded_with_trajectory_length(tmp_path):
     cfg = UpsampleConfig(rate_hz=40.0)
-    warm = write_plane_store(tmp_path / "warm.zarr", frames=3)
-    upsample(warm, tmp_path / "warm_out.zarr", cfg, show_progress=False)  # imports, numba caches
+    srcs = {t: write_plane_store(tmp_path / f"in{t}.zarr", frames=t) for t in (6, 48)}
+    # first a full run: imports and every compiled kernel it needs (loaded lazily) are in place
+    upsample(srcs[48], tmp_path / "warm_out.zarr", cfg, show_progress=False)
     peaks = {}
-    for t in (6, 48):
-        src = write_plane_store(tmp_path / f"in{t}.zarr", frames=t)
+    for t, src in srcs.items():
         tracemalloc.start()
         upsample(src, tmp_path / f"out{t}.zarr", cfg, show_progress=False)
         peaks[t] = tracemalloc.get_traced_memory()[1]
