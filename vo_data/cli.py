@@ -9,31 +9,11 @@ import sys
 
 import typer
 
+from vo_data import __version__
+from vo_data.cli_app import make_app, run_app
 from vo_data.errors import UserError
 
-app = typer.Typer(
-    name="vo-data",
-    help="TartanAirV2-layout trajectories -> chunked Zarr stores -> 20/40 Hz re-renders -> regime streams.",
-    no_args_is_help=True,
-    add_completion=False,
-    pretty_exceptions_enable=False,
-)
-
-
-def _version(value: bool) -> None:
-    if value:
-        from vo_data import __version__
-
-        print(f"vo-data {__version__}")
-        raise typer.Exit()
-
-
-@app.callback()
-def _root(
-    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
-                                 help="Print the version and exit."),
-) -> None:
-    """Run `vo-data COMMAND --help` for the options of a command."""
+app = make_app("vo-data", "TartanAirV2-layout trajectories -> chunked Zarr stores -> 20/40 Hz re-renders -> regime streams.", __version__)
 
 
 @app.command()
@@ -216,15 +196,8 @@ def upsample(
 
 
 def main() -> None:
-    """Console entry point: user mistakes become one line on stderr and exit code 2."""
-    try:
-        app()
-    except UserError as e:
-        print(f"vo-data: error: {e}", file=sys.stderr)
-        sys.exit(e.exit_code)
-    except KeyboardInterrupt:
-        print("vo-data: interrupted", file=sys.stderr)
-        sys.exit(130)
+    """Console entry point (see :func:`vo_data.cli_app.run_app`)."""
+    run_app(app, "vo-data")
 
 
 if __name__ == "__main__":

@@ -9,31 +9,11 @@ import sys
 
 import typer
 
+from vo_rl import __version__
+from vo_data.cli_app import make_app, run_app
 from vo_data.errors import UserError
 
-app = typer.Typer(
-    name="vo-rl",
-    help="Adaptive KLT frontend: track, reward, train (PPO), baselines, evaluate, export.",
-    no_args_is_help=True,
-    add_completion=False,
-    pretty_exceptions_enable=False,
-)
-
-
-def _version(value: bool) -> None:
-    if value:
-        from vo_rl import __version__
-
-        print(f"vo-rl {__version__}")
-        raise typer.Exit()
-
-
-@app.callback()
-def _root(
-    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
-                                 help="Print the version and exit."),
-) -> None:
-    """Run `vo-rl COMMAND --help` for the options of a command."""
+app = make_app("vo-rl", "Adaptive KLT frontend: track, reward, train (PPO), baselines, evaluate, export.", __version__)
 
 
 @app.command()
@@ -316,15 +296,8 @@ def expand_multi_value(argv: list[str]) -> list[str]:
 
 
 def main() -> None:
-    """Console entry point: user mistakes become one line on stderr and exit code 2."""
-    try:
-        app(args=expand_multi_value(sys.argv[1:]))
-    except UserError as e:
-        print(f"vo-rl: error: {e}", file=sys.stderr)
-        sys.exit(e.exit_code)
-    except KeyboardInterrupt:
-        print("vo-rl: interrupted", file=sys.stderr)
-        sys.exit(130)
+    """Console entry point (see :func:`vo_data.cli_app.run_app`)."""
+    run_app(app, "vo-rl", expand_multi_value(sys.argv[1:]))
 
 
 if __name__ == "__main__":
