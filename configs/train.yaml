@@ -10,6 +10,7 @@ train:
   vec_env: subproc             # subproc (spawned workers) | dummy (one process)
   checkpoint_every: 1000000    # transitions between checkpoints (rounded up to whole rollouts)
   keep_checkpoints: 0          # newest checkpoints kept (0: all)
+  torch_threads: 1             # learner threads in PPO updates (0: torch default); rollouts use 1
   encoder: ""                  # frozen encoder dir from `vo-rl pretrain-encoder` (or --encoder)
   splits:                      # trajectory keys ENV/DIFFICULTY/TRAJ or fnmatch patterns
     train: []                  # empty: every complete trajectory not in test

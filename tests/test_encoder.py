@@ -129,3 +129,49 @@ def test_embedding_cache_equals_live_inference(tmp_path):
     assert third.written == [("Coded/Data_easy/P000", "blur")]
     g = vstore.open_store(url, "r")["Coded/Data_easy/P000"]
     assert np.array_equal(np.asarray(g[embed_path(enc_id, REGIMES[1])][:]), before)
+
+
+# ------------------------------------------------------------------ bandit pretraining
+def test_drift_reward_is_minus_mean_capped_epe():
+    from types import SimpleNamespace
+
+    from vo_rl.bandit import drift_reward
+
+    h, w = 40, 50
+    flow = np.zeros((h, w, 2), np.float32)
+    flow[..., 0] = 1.5                                  # every pixel moves 1.5 px right
+    mask = np.zeros((h, w), np.uint8)
+    prev = np.array([[10.0, 10.0], [20.0, 15.0], [30.0, 25.0]])
+    pts = prev + [[1.5, 0.0], [1.5, 3.0], [41.5, 0.0]]  # errors 0, 3, 40 (capped at 20)
+    upd = SimpleNamespace(pts=pts, prev_pts=prev)
+    assert drift_reward(upd, flow, mask, 20.0) == pytest.approx(-(0 + 3 + 20) / 3)
+    mask[:] = 100                                       # no valid ground truth: -cap
+    assert drift_reward(upd, flow, mask, 20.0) == -20.0
+
+
+def test_bandit_env_and_pretraining_end_to_end(fixture_store, tmp_path):
+    import warnings
+
+    from gymnasium.utils.env_checker import check_env
+
+    from vo_rl.bandit import PatchSizeBandit, PretrainConfig, pretrain_encoder
+
+    refs = resolve_split([fixture_store], SplitConfig(), "train")
+    env = PatchSizeBandit(refs, PretrainConfig(), seed=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        check_env(env, skip_render_check=True)
+    obs, _ = env.reset(seed=1)
+    assert obs["image"].shape == (1, 96, 96) and obs["image"].dtype == np.uint8
+    _, r, term, trunc, info = env.step(np.array([0.0], np.float32))
+    assert term and not trunc and -20.0 <= r <= 0.0 and info["patch_size"] == 23  # bin 10 of 20: 3 + 2 * 10
+    cfg = PretrainConfig(steps=48, learning_starts=16, batch_size=8, buffer_size=64, device="cpu")
+    enc_id = pretrain_encoder([fixture_store], cfg, tmp_path / "enc", progress=False)
+    enc, loaded_id = load_encoder(tmp_path / "enc")
+    assert loaded_id == enc_id and not enc.training
+    meta = json.loads((tmp_path / "enc" / "encoder.json").read_text())
+    assert meta["training"]["trajectories"] == ["Fixture/Data_easy/P000", "Fixture/Data_easy/P001"]
+    # the saved weights are trained ones: batch-norm statistics moved away from their init
+    assert not torch.allclose(enc.features[1].running_mean, torch.zeros(16))
+    with pytest.raises(UserError, match="already holds"):
+        pretrain_encoder([fixture_store], cfg, tmp_path / "enc", progress=False)

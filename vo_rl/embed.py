@@ -50,7 +50,6 @@ def embed_store(store_url: str | Path, encoder_dir: str | Path,
     Raises:
         UserError: not a store, no complete trajectory, or a bad encoder directory.
     """
-    import torch
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     from vo_data import store as vstore
@@ -74,7 +73,6 @@ def embed_store(store_url: str | Path, encoder_dir: str | Path,
             else:
                 todo.append((key, regime))
     total = sum(int(root[k][r.array_path].shape[0]) for k, r in todo)
-    torch.set_grad_enabled(False)
     with Progress(TextColumn("[bold]embed"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                   disable=not show_progress) as bar:
         task = bar.add_task("embed", total=total or None)

@@ -35,6 +35,8 @@ Observation (``Dict``, see :mod:`vo_rl.policy`):
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
@@ -79,10 +81,14 @@ def fourier_features(index: int | np.ndarray, bands: int = FOURIER_BANDS) -> np.
     Returns:
         (2 * bands,) float32 for a scalar, (N, 2 * bands) for an array.
     """
-    idx = np.asarray(index, dtype=np.float64)
-    v = idx / float(2 ** bands)
-    ang = np.pi * v[..., None] * (2.0 ** np.arange(bands))
+    ang = np.asarray(index, dtype=np.float64)[..., None] * _angular_frequencies(bands)
     return np.concatenate([np.sin(ang), np.cos(ang)], axis=-1).astype(np.float32)
+
+
+@functools.lru_cache(maxsize=8)
+def _angular_frequencies(bands: int) -> np.ndarray:
+    """(bands,) pi 2^k / 2^bands, radians per frame."""
+    return np.pi * (2.0 ** np.arange(bands)) / float(2 ** bands)
 
 
 @dataclass(frozen=True)
@@ -119,6 +125,15 @@ def observation_space(cfg: EnvConfig) -> spaces.Dict:
         "obs": spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32),
         "priv": spaces.Box(-1.0, 1.0, (2 * cfg.fourier_bands,), np.float32),
     })
+
+
+def _step_reward_fields() -> tuple[str, ...]:
+    from vo_rl.reward import StepReward
+
+    return tuple(f.name for f in dataclasses.fields(StepReward))
+
+
+_STEP_REWARD_FIELDS = _step_reward_fields()
 
 
 def _tracked_count(result: Any) -> int:
@@ -249,7 +264,7 @@ class FrontendEnv(gym.Env):
             self._frame = self._stream.next()
             obs_frame = self._frame
         info = self._info(last)
-        info.update(r.as_dict())
+        info.update({name: getattr(r, name) for name in _STEP_REWARD_FIELDS})
         info.update(fast_threshold=params.fast_threshold, patch_size=params.patch_size,
                     ransac_px=params.ransac_px, n_tracked=_tracked_count(results[-1]),
                     n_updates=len(results))

@@ -122,6 +122,9 @@ class TrainConfig:
         vec_env: "subproc" (spawned workers) or "dummy" (all envs in this process).
         checkpoint_every: transitions between checkpoints (rounded up to whole rollouts).
         keep_checkpoints: how many newest checkpoints to keep (0: all).
+        torch_threads: intra-op threads of the learner process during PPO updates (0: torch's
+            default); rollouts always use 1, the policy's MLPs are tiny and the env workers need
+            the cores (on 2 busy cores, 2 threads made a 128-sample update 10x slower, measured).
         encoder: directory of the frozen encoder (``vo-rl pretrain-encoder --out``).
         splits: train/test trajectory keys or patterns.
         env: environment settings (K, reward s, frontend, runtime model, regime schedule).
@@ -135,6 +138,7 @@ class TrainConfig:
     vec_env: str = "subproc"
     checkpoint_every: int = 1_000_000
     keep_checkpoints: int = 0
+    torch_threads: int = 1
     encoder: str = ""
     splits: SplitConfig = field(default_factory=SplitConfig)
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -147,6 +151,7 @@ class TrainConfig:
         check_choice("vec_env", self.vec_env, ["subproc", "dummy"])
         check_range("checkpoint_every", self.checkpoint_every, 1, 10**13)
         check_range("keep_checkpoints", self.keep_checkpoints, 0, 10**6)
+        check_range("torch_threads", self.torch_threads, 0, 4096)
         if not re.fullmatch(r"auto|cpu|cuda(:\d+)?|mps", self.device):
             raise UserError(f"device = {self.device!r} is not allowed; expected auto, cpu, cuda or cuda:N")
         rollout = self.n_envs * self.ppo.n_steps
@@ -365,7 +370,7 @@ def _learn(refs: list[TrajRef], cfg: TrainConfig, out: Path, encoder_dir: str, e
     from stable_baselines3.common.utils import set_random_seed
 
     from vo_rl.policy import PrivilegedCriticPolicy
-    from vo_rl.train_callbacks import CheckpointOnRollout, RewardTermsLogger, RichProgress
+    from vo_rl.train_callbacks import CheckpointOnRollout, RewardTermsLogger, RichProgress, TorchThreads
 
     ckpt = latest_checkpoint(out) if resume else None
     done_steps = 0
@@ -389,7 +394,7 @@ def _learn(refs: list[TrajRef], cfg: TrainConfig, out: Path, encoder_dir: str, e
         steps0 = int(model.num_timesteps)
         if remaining > 0:
             callbacks = [CheckpointOnRollout(out / "checkpoints", cfg.checkpoint_every, cfg.keep_checkpoints),
-                         RewardTermsLogger()]
+                         RewardTermsLogger(), TorchThreads(cfg.torch_threads)]
             if progress:
                 callbacks.append(RichProgress(cfg.total_steps))
             model.learn(remaining, callback=CallbackList(callbacks), reset_num_timesteps=False,

@@ -126,3 +126,27 @@ class RichProgress(BaseCallback):
         if self._progress is not None:
             self._progress.update(self._task, completed=self.num_timesteps)
             self._progress.stop()
+
+
+class TorchThreads(BaseCallback):
+    """One torch thread while collecting rollouts (batch-of-n_envs forwards of tiny MLPs, next to
+    the env workers), ``update_threads`` during the PPO update (0: torch's default)."""
+
+    def __init__(self, update_threads: int) -> None:
+        super().__init__()
+        import torch
+
+        self.update_threads = int(update_threads) or torch.get_num_threads()
+
+    def _on_rollout_start(self) -> None:
+        import torch
+
+        torch.set_num_threads(1)
+
+    def _on_rollout_end(self) -> None:
+        import torch
+
+        torch.set_num_threads(self.update_threads)
+
+    def _on_step(self) -> bool:
+        return True

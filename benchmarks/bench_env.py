@@ -1,0 +1,193 @@
+"""Benchmark of the training environment and of PPO training throughput.
+
+1. Env step time against the bare frontend on the same frames and actions: the env (regime
+   stream reads with prefetch, cached embeddings, reward) is stepped with a fixed seeded action
+   sequence; then a bare ``KLTFrontend`` runs ``update`` on exactly the frames the env processed
+   (preloaded into memory) with the same parameters. Goal: env / bare <= 1.25.
+2. Training transitions per second of ``vo-rl train``'s PPO (paper hyperparameters except
+   n_envs, and batch = one rollout) with 1 worker (DummyVecEnv) and 2 workers (SubprocVecEnv,
+   spawn), against the ideal ``min(workers, cores) / env step time``. Goal: >= 0.8.
+
+Prints peak RSS (this process and its children). Small defaults finish in about a minute on an
+idle 2-core machine; ``--size 640 --steps 2000`` is closer to TartanAirV2.
+
+    .venv/bin/python benchmarks/bench_env.py [--size 128] [--frames 60] [--steps 600]
+        [--train-steps 2048] [--no-train]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+def build_store(root: Path, size: int, frames: int, trajectories: int) -> str:
+    from vo_data.stages.augment import AugmentConfig, augment
+    from vo_data.stages.convert import ConvertConfig, convert
+    from vo_data.synth.writer import SynthConfig, write_synth
+
+    store = root / "store.zarr"
+    write_synth(root / "raw", SynthConfig(env="Bench", trajectories=trajectories, frames=frames, size=size,
+                                          rate_hz=10.0, seed=0), progress=False)
+    convert(root / "raw", store, ConvertConfig(), show_progress=False)
+    augment(store, AugmentConfig(), show_progress=False)
+    return str(store)
+
+
+def _actions(steps: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    # a sensible operating range (low-to-mid FAST thresholds), not uniform noise over the grid
+    return np.column_stack([rng.uniform(-1, -0.3, steps), rng.uniform(-1, 1, steps),
+                            rng.uniform(-1, 1, steps)]).astype(np.float32)
+
+
+def _plan(refs, enc_dir: str, enc_id: str, actions: np.ndarray, seed: int) -> list:
+    """[(trajectory, frame, regime, action)] an env seeded ``seed`` processes for ``actions``."""
+    from vo_rl.env import EnvConfig, FrontendEnv
+
+    env = FrontendEnv(refs, EnvConfig(), seed=seed, encoder_dir=enc_dir, encoder_id=enc_id)
+    _, info = env.reset(seed=seed)
+    plan = []
+    for a in actions:
+        plan.append((info["trajectory"], info["frame"], info["regime"], a))
+        _, _, _, trunc, step_info = env.step(a)
+        if trunc:
+            _, info = env.reset()
+        else:
+            info = {"trajectory": step_info["trajectory"], "frame": step_info["frame"] + 1,
+                    "regime": env._frame.regime.value}
+    env.close()
+    return plan
+
+
+def bench_env(store: str, enc_dir: str, enc_id: str, steps: int, block: int, seed: int = 0) -> dict:
+    """Env vs bare frontend on the same frames and actions.
+
+    The two run interleaved in blocks of ``block`` steps (env block, then the bare frontend on the
+    same frames, each keeping its own state), so both see the same background load on a shared
+    machine; the sums of the block times are compared.
+    """
+    from vo_data import store as vstore
+    from vo_rl import params as P
+    from vo_rl.env import EnvConfig, FrontendEnv
+    from vo_rl.frontend import KLTFrontend
+    from vo_rl.splits import SplitConfig, resolve_split
+
+    refs = resolve_split([store], SplitConfig(), "train")
+    actions = _actions(steps, seed)
+    _plan(refs, enc_dir, enc_id, actions[:30], seed + 1)       # warm-up: numba, page cache
+    plan = _plan(refs, enc_dir, enc_id, actions, seed)
+    root = vstore.open_store(store)
+    frames = [np.asarray(root[k][f"images/{reg}"][f]) for k, f, reg, _ in plan]
+    params = [P.params_from_action(a) for *_, a in plan]
+    fe = {r.key: KLTFrontend(EnvConfig().frontend, np.asarray(r.K)) for r in refs}
+    env = FrontendEnv(refs, EnvConfig(), seed=seed, encoder_dir=enc_dir, encoder_id=enc_id)
+    env.reset(seed=seed)
+    env_s = bare_s = 0.0
+    for lo in range(0, steps, block):
+        hi = min(lo + block, steps)
+        t0 = time.perf_counter()
+        for a in actions[lo:hi]:
+            if env.step(a)[3]:
+                env.reset()
+        env_s += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for (k, f, _, _), gray, p in zip(plan[lo:hi], frames[lo:hi], params[lo:hi]):
+            if f == 0:
+                fe[k].reset()
+            fe[k].update(gray, p)
+        bare_s += time.perf_counter() - t0
+    assert env.live_embeddings == 0, "benchmark expects cached embeddings"
+    env.close()
+    return {"steps": steps, "env_ms": env_s / steps * 1e3, "bare_ms": bare_s / steps * 1e3,
+            "ratio": env_s / bare_s}
+
+
+def bench_train(store: str, enc_dir: str, enc_id: str, n_envs: int, total: int) -> float:
+    """Steady-state PPO transitions/s of the trainer's pieces (vec env, policy, callbacks): one
+    warm-up rollout + update first (worker start, numba loading), then ``total`` timed."""
+    from stable_baselines3 import PPO
+
+    from vo_rl.policy import PrivilegedCriticPolicy
+    from vo_rl.splits import resolve_split
+    from vo_rl.train import load_train_config, make_vec_env, ppo_kwargs
+    from vo_rl.train_callbacks import TorchThreads
+
+    cfg = load_train_config(REPO / "configs" / "train.yaml", overrides={
+        "n_envs": n_envs, "total_steps": total, "encoder": enc_dir,
+        "vec_env": "subproc" if n_envs > 1 else "dummy",
+        "ppo": {"n_steps": 128, "batch_size": 128 * n_envs}})
+    refs = resolve_split([store], cfg.splits, "train")
+    vec = make_vec_env(refs, cfg, enc_dir, enc_id)
+    try:
+        model = PPO(PrivilegedCriticPolicy, vec, device="cpu", verbose=0, **ppo_kwargs(cfg))
+        threads = TorchThreads(cfg.torch_threads)
+        model.learn(128 * n_envs, callback=threads)
+        t0 = time.perf_counter()
+        model.learn(total, callback=threads, reset_num_timesteps=False)
+        return (model.num_timesteps - 128 * n_envs) / (time.perf_counter() - t0)
+    finally:
+        vec.close()
+
+
+def peak_rss_mb() -> tuple[float, float]:
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    return own, children
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--size", type=int, default=128, help="square image size, px")
+    ap.add_argument("--frames", type=int, default=60, help="frames per trajectory")
+    ap.add_argument("--trajectories", type=int, default=2)
+    ap.add_argument("--steps", type=int, default=600, help="env steps timed")
+    ap.add_argument("--block", type=int, default=20, help="steps per alternated env/bare block")
+    ap.add_argument("--train-steps", type=int, default=2048, help="transitions per training run")
+    ap.add_argument("--no-train", action="store_true", help="skip the training-throughput part")
+    args = ap.parse_args()
+
+    import torch
+
+    from vo_rl.embed import embed_store
+    from vo_rl.encoder import ImageEncoder, freeze, save_encoder
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    with tempfile.TemporaryDirectory(prefix="bench_env_") as tmp:
+        tmp = Path(tmp)
+        t0 = time.perf_counter()
+        store = build_store(tmp, args.size, args.frames, args.trajectories)
+        torch.manual_seed(0)
+        enc_dir = str(tmp / "enc")
+        enc_id = save_encoder(freeze(ImageEncoder()), enc_dir)
+        embed_store(store, enc_dir, show_progress=False)
+        print(f"fixture: {args.trajectories} x {args.frames} frames, {args.size}x{args.size} px "
+              f"(built in {time.perf_counter() - t0:.1f} s); {cores} cores")
+        r = bench_env(store, enc_dir, enc_id, args.steps, args.block)
+        print(f"env step       {r['env_ms']:7.3f} ms   bare frontend {r['bare_ms']:7.3f} ms   "
+              f"ratio {r['ratio']:.3f}  (goal <= 1.25)")
+        if not args.no_train:
+            step_s = r["env_ms"] / 1e3
+            for workers in (1, 2):
+                tps = bench_train(store, enc_dir, enc_id, workers, args.train_steps)
+                ideal = min(workers, cores) / step_s
+                print(f"train {workers} worker{'s' if workers > 1 else ' '}  {tps:8.1f} transitions/s   "
+                      f"ideal {ideal:8.1f}   ratio {tps / ideal:.3f}  (goal >= 0.8)")
+            print(f"5e7 transitions at the {workers}-worker rate: {5e7 / tps / 3600:.1f} h on {cores} cores "
+                  f"({args.size}x{args.size} px)")
+    own, children = peak_rss_mb()
+    print(f"peak RSS: this process {own:.0f} MB, largest child {children:.0f} MB")
+
+
+if __name__ == "__main__":
+    main()
