@@ -31,3 +31,40 @@ def make_fixture_store(root: Path, *, trajectories: int = 2, frames: int = 40, s
 def fixture_store(tmp_path_factory) -> str:
     """Two 40-frame 96x96 fixture trajectories at 10 Hz with all regime streams (read only!)."""
     return make_fixture_store(tmp_path_factory.mktemp("fixture_store"))
+
+
+def run_vo_data(monkeypatch, capture, *args) -> tuple[int, str, str]:
+    """Run ``vo-data ARGS`` in this process; return (exit code, stdout, stderr).
+
+    ``capture`` is pytest's ``capsys``, or ``capfd`` to also catch what C libraries print.
+    """
+    import sys
+
+    from vo_data.cli import main
+
+    monkeypatch.setattr(sys, "argv", ["vo-data", *map(str, args)])
+    with pytest.raises(SystemExit) as e:
+        main()
+    out, err = capture.readouterr()
+    return e.value.code or 0, out, err
+
+
+def tree_bytes(root: Path) -> dict[str, bytes]:
+    """Relative path -> bytes of every file under ``root`` (stores compared byte for byte)."""
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def sigkill_when(proc, ready, timeout_s: float = 120.0, poll_s: float = 0.002) -> bool:
+    """SIGKILL the subprocess ``proc`` as soon as ``ready()`` holds (or after ``timeout_s``).
+
+    Returns True when it was killed, False when it had already finished.
+    """
+    import signal
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while not ready() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(poll_s)
+    proc.kill()  # a no-op once the process has been reaped
+    proc.wait()
+    return proc.returncode == -signal.SIGKILL

@@ -3,16 +3,15 @@
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+from conftest import sigkill_when
 from vo_data import store
 from vo_data.regimes import Regime
 from vo_data.stages import augment as aug
@@ -214,11 +213,7 @@ def test_sigkill_part_way_then_rerun_gives_the_same_bytes(tmp_path):
         url = make_store(tmp_path / f"s{attempt}.zarr", **kw)
         chunks = Path(url) / "Env" / "Data_easy" / "P000" / "images" / "nominal" / "c"
         proc = _cli("augment", url)
-        deadline = time.monotonic() + 60
-        while not chunks.exists() and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.005)
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait()
+        sigkill_when(proc, chunks.exists, timeout_s=60, poll_s=0.005)
         g = store.open_store(url)["Env/Data_easy/P000"]
         if not all(store.is_array_complete(g, r.array_path) for r in Regime):
             break

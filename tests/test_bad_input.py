@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from _raw_factory import write_raw
+from conftest import run_vo_data
 from vo_data import store
-from vo_data.cli import main
 from vo_data.tartanair import depth_name, flow_name, rgb_name
 
 VO_DATA = str(Path(sys.executable).with_name("vo-data"))
@@ -182,14 +182,6 @@ CORPUS: list[Callable[[Path], tuple[object, str]]] = [
 ]
 
 
-def _run(monkeypatch, capfd, *args) -> tuple[int, str, str]:
-    monkeypatch.setattr(sys, "argv", ["vo-data", *map(str, args)])
-    with pytest.raises(SystemExit) as e:
-        main()
-    out, err = capfd.readouterr()
-    return e.value.code or 0, out, err
-
-
 def _complete(url: Path) -> list[str]:
     if not (url / "zarr.json").exists():
         return []
@@ -202,7 +194,7 @@ def test_defect_gives_one_line_and_nothing_complete(defect, tmp_path, monkeypatc
     c = write_raw(raw, frames=T, height=H, width=W)
     where, problem = defect(c.path)
     url = tmp_path / "s.zarr"
-    code, out, err = _run(monkeypatch, capfd, "convert", raw, url, "--chunk-frames", "2")
+    code, out, err = run_vo_data(monkeypatch, capfd, "convert", raw, url, "--chunk-frames", "2")
     lines = err.strip().splitlines()
     assert code == 2
     assert len(lines) == 1, lines
@@ -219,18 +211,18 @@ def test_bad_trajectory_does_not_stop_the_others(tmp_path, monkeypatch, capfd):
     write_raw(raw, name="P002", frames=T, height=H, width=W, seed=2)
     f, problem = truncated_rgb(bad.path)  # frame 2: found after the first block was written
     url = tmp_path / "s.zarr"
-    code, out, err = _run(monkeypatch, capfd, "convert", raw, url, "--chunk-frames", "2")
+    code, out, err = run_vo_data(monkeypatch, capfd, "convert", raw, url, "--chunk-frames", "2")
     assert code == 2
     assert err.strip().splitlines() == [err.strip()] and f"{f}: {problem}" in err
     assert "2 converted, 0 already complete, 1 failed" in out
     assert _complete(url) == ["Fixture/Data_easy/P000", "Fixture/Data_easy/P002"]
     root = store.open_store(str(url))
     assert store.list_trajectories(root, complete_only=False) == [f"Fixture/Data_easy/P00{i}" for i in range(3)]
-    code, out, _ = _run(monkeypatch, capfd, "validate", url)
+    code, out, _ = run_vo_data(monkeypatch, capfd, "validate", url)
     assert code == 1 and "P001: incomplete" in out
     # fix the file, rerun: only the failed trajectory is converted
     write_raw(raw, name="P001", frames=T, height=H, width=W, seed=1)
-    code, out, err = _run(monkeypatch, capfd, "convert", raw, url, "--chunk-frames", "2")
+    code, out, err = run_vo_data(monkeypatch, capfd, "convert", raw, url, "--chunk-frames", "2")
     assert code == 0 and "1 converted, 2 already complete, 0 failed" in out, err
     assert len(_complete(url)) == 3
 
@@ -243,7 +235,7 @@ def test_bad_trajectory_does_not_stop_the_others(tmp_path, monkeypatch, capfd):
 ], ids=["empty", "missing", "no-trajectory-folders"])
 def test_empty_or_missing_root(make_root, problem, tmp_path, monkeypatch, capfd):
     root = make_root(tmp_path / "raw")
-    code, _, err = _run(monkeypatch, capfd, "convert", root, tmp_path / "s.zarr")
+    code, _, err = run_vo_data(monkeypatch, capfd, "convert", root, tmp_path / "s.zarr")
     assert code == 2
     assert err.strip().splitlines() == [f"vo-data: error: {root}: {err.split(': ', 3)[-1].strip()}"]
     assert problem in err
@@ -259,7 +251,7 @@ def test_empty_or_missing_root(make_root, problem, tmp_path, monkeypatch, capfd)
 def test_bad_options(args, problem, tmp_path, monkeypatch, capfd):
     raw = tmp_path / "raw"
     write_raw(raw, frames=3, height=H, width=W)
-    code, _, err = _run(monkeypatch, capfd, "convert", raw, tmp_path / "s.zarr", *args)
+    code, _, err = run_vo_data(monkeypatch, capfd, "convert", raw, tmp_path / "s.zarr", *args)
     assert code == 2 and len(err.strip().splitlines()) == 1 and problem in err, err
 
 
@@ -269,11 +261,11 @@ def test_store_path_not_a_store(tmp_path, monkeypatch, capfd):
     busy = tmp_path / "busy"
     busy.mkdir()
     (busy / "thesis.tex").write_text("keep me")
-    code, _, err = _run(monkeypatch, capfd, "convert", raw, busy)
+    code, _, err = run_vo_data(monkeypatch, capfd, "convert", raw, busy)
     assert code == 2 and f"{busy}: folder exists, is not empty and is not a zarr store" in err
     assert (busy / "thesis.tex").read_text() == "keep me"
     for cmd in ("info", "validate"):
-        code, _, err = _run(monkeypatch, capfd, cmd, busy)
+        code, _, err = run_vo_data(monkeypatch, capfd, cmd, busy)
         assert code == 2 and err.strip() == f"vo-data: error: {busy}: not a zarr group; expected a " \
                                             "vo-adapt store written by `vo-data convert`"
 

@@ -4,11 +4,8 @@ parallel bytes, bounded memory, info and validate."""
 from __future__ import annotations
 
 import json
-import os
-import signal
 import subprocess
 import sys
-import time
 import tracemalloc
 from pathlib import Path
 
@@ -18,26 +15,14 @@ import zarr
 from scipy.spatial.transform import Rotation
 
 from _raw_factory import write_raw
+from conftest import run_vo_data, sigkill_when, tree_bytes
 from vo_data import store
-from vo_data.cli import main
 from vo_data.stages.convert import ConvertConfig, convert
 
 # OpenCV camera axes in NED body coordinates, written out by hand: x right = body y,
 # y down = body z, z forward = body x.
 P_BODY_CV = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 VO_DATA = str(Path(sys.executable).with_name("vo-data"))
-
-
-def run_cli(monkeypatch, capsys, *args):
-    monkeypatch.setattr(sys, "argv", ["vo-data", *map(str, args)])
-    with pytest.raises(SystemExit) as e:
-        main()
-    out, err = capsys.readouterr()
-    return e.value.code or 0, out, err
-
-
-def tree_bytes(root: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 def test_store_holds_exactly_the_raw_data(tmp_path):
@@ -76,7 +61,7 @@ def test_pose_axes_hand_computed(tmp_path, monkeypatch, capsys):
     s = float(np.sqrt(0.5))
     # frame 0: identity at (1,2,3); frame 1: 90 degree yaw about NED down (body forward -> east)
     (c.path / "pose_lcam_front.txt").write_text(f"1 2 3 0 0 0 1\n0 0 0 0 0 {s!r} {s!r}\n")
-    code, _, err = run_cli(monkeypatch, capsys, "convert", raw, tmp_path / "s.zarr")
+    code, _, err = run_vo_data(monkeypatch, capsys, "convert", raw, tmp_path / "s.zarr")
     assert code == 0, err
     T = store.open_store(str(tmp_path / "s.zarr"))["Fixture/Data_easy/P000"]["T_world_cam"][:]
     # identity body: camera x (right) = east, y (down) = down, z (forward) = north
@@ -89,15 +74,15 @@ def test_cli_intrinsics_rate_and_chunks(tmp_path, monkeypatch, capsys):
     raw = tmp_path / "raw"
     write_raw(raw, frames=5, height=8, width=10)
     url = tmp_path / "s.zarr"
-    code, out, err = run_cli(monkeypatch, capsys, "convert", raw, url, "--intrinsics", "10,11,4.5,3.5",
-                             "--rate-hz", "20", "--chunk-frames", "2")
+    code, out, err = run_vo_data(monkeypatch, capsys, "convert", raw, url, "--intrinsics", "10,11,4.5,3.5",
+                                 "--rate-hz", "20", "--chunk-frames", "2")
     assert code == 0 and err == ""
     assert "1 converted" in out
     g = store.open_store(str(url))["Fixture/Data_easy/P000"]
     assert g.attrs["K"] == [[10.0, 0.0, 4.5], [0.0, 11.0, 3.5], [0.0, 0.0, 1.0]]
     np.testing.assert_allclose(g["stamp_s"][:], [0, 0.05, 0.1, 0.15, 0.2], atol=1e-15)
     assert g["depth_m"].chunks == (2, 8, 10)
-    code, out, err = run_cli(monkeypatch, capsys, "validate", url)
+    code, out, err = run_vo_data(monkeypatch, capsys, "validate", url)
     assert code == 0, out
 
 
@@ -116,7 +101,7 @@ def test_rerun_skips_complete_and_redoes_incomplete(tmp_path, monkeypatch, capsy
     chunk = url / "Fixture/Data_easy/P001/rgb/c/0/0/0/0"
     chunk.write_bytes(chunk.read_bytes()[:5])
     (url / "Fixture/Data_easy/P001/stray").write_text("left over")
-    code, out, _ = run_cli(monkeypatch, capsys, "convert", raw, url, "--chunk-frames", "2")
+    code, out, _ = run_vo_data(monkeypatch, capsys, "convert", raw, url, "--chunk-frames", "2")
     assert code == 0
     assert "1 converted, 1 already complete, 0 failed" in out
     assert {p: p.stat().st_mtime_ns for p in done.rglob("*") if p.is_file()} == mtimes
@@ -127,8 +112,8 @@ def test_rerun_with_other_options_is_refused(tmp_path, monkeypatch, capsys):
     raw = tmp_path / "raw"
     write_raw(raw, frames=3, height=8, width=8)
     url = tmp_path / "s.zarr"
-    assert run_cli(monkeypatch, capsys, "convert", raw, url)[0] == 0
-    code, _, err = run_cli(monkeypatch, capsys, "convert", raw, url, "--rate-hz", "20")
+    assert run_vo_data(monkeypatch, capsys, "convert", raw, url)[0] == 0
+    code, _, err = run_vo_data(monkeypatch, capsys, "convert", raw, url, "--rate-hz", "20")
     assert code == 2
     assert len(err.strip().splitlines()) == 1
     assert "Fixture/Data_easy/P000: already converted with" in err and "'rate_hz': 10.0" in err
@@ -146,8 +131,8 @@ def test_two_workers_and_a_scheduler_write_the_same_bytes(tmp_path, monkeypatch,
     assert report.count("converted") == 3
     assert tree_bytes(tmp_path / "one.zarr") == tree_bytes(tmp_path / "two.zarr")
     with LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=":0") as cluster:
-        code, out, _ = run_cli(monkeypatch, capsys, "convert", raw, tmp_path / "sched.zarr", "--chunk-frames", "2",
-                               "--scheduler", cluster.scheduler_address)
+        code, out, _ = run_vo_data(monkeypatch, capsys, "convert", raw, tmp_path / "sched.zarr",
+                                   "--chunk-frames", "2", "--scheduler", cluster.scheduler_address)
     assert code == 0 and "3 converted" in out
     assert tree_bytes(tmp_path / "one.zarr") == tree_bytes(tmp_path / "sched.zarr")
 
@@ -160,7 +145,7 @@ def test_single_trajectory_folder_and_memory_url(tmp_path, monkeypatch, capsys):
     report = convert(c.path, url, show_progress=False)  # RAW_ROOT = one trajectory folder
     assert [(o.key, o.status) for o in report.outcomes] == [("Env/Data_easy/P000", "converted")]
     np.testing.assert_array_equal(store.open_store(url)["Env/Data_easy/P000"]["rgb"][:], c.rgb)
-    code, _, err = run_cli(monkeypatch, capsys, "convert", c.path, url, "--workers", "2")
+    code, _, err = run_vo_data(monkeypatch, capsys, "convert", c.path, url, "--workers", "2")
     assert code == 2 and "memory:// store lives in one process" in err
 
 
@@ -193,12 +178,7 @@ def test_sigkill_then_rerun_equals_uninterrupted(tmp_path):
 
     proc = subprocess.Popen([VO_DATA, *args[:2], str(url), *args[2:]],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + 120
-    while not _killable(url) and proc.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.002)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL, "convert finished before it could be killed"
+    assert sigkill_when(proc, lambda: _killable(url)), "convert finished before it could be killed"
     groups = _groups(url)
     at_kill = sorted(k for k, done in groups.items() if done)
     assert 1 <= len(at_kill) < 4 and not all(groups.values()), groups  # one group cut part way
@@ -238,7 +218,7 @@ def test_info_json_numbers(tmp_path, monkeypatch, capsys):
     write_raw(raw, name="P001", frames=4, height=8, width=12, seed=1)
     url = tmp_path / "s.zarr"
     convert(raw, url, ConvertConfig(chunk_frames=4), show_progress=False)
-    code, out, _ = run_cli(monkeypatch, capsys, "info", url, "--json")
+    code, out, _ = run_vo_data(monkeypatch, capsys, "info", url, "--json")
     assert code == 0
     info = json.loads(out)
     assert info["schema_version"] == 1
@@ -258,7 +238,7 @@ def test_info_json_numbers(tmp_path, monkeypatch, capsys):
     total_stored = sum(_file_bytes(url / t["key"]) - (url / t["key"] / "zarr.json").stat().st_size
                        for t in info["trajectories"])
     assert info["totals"]["nbytes_stored"] == total_stored
-    code, out, _ = run_cli(monkeypatch, capsys, "info", url)  # the table renders too
+    code, out, _ = run_vo_data(monkeypatch, capsys, "info", url)  # the table renders too
     assert code == 0 and "Fixture/Data_easy/P001" in out
 
 
@@ -268,7 +248,7 @@ def test_validate_catches_each_fault(tmp_path, monkeypatch, capsys):
         write_raw(raw, name=f"P00{i}", frames=6, height=8, width=8, seed=i)
     url = tmp_path / "s.zarr"
     convert(raw, url, ConvertConfig(chunk_frames=2), show_progress=False)
-    assert run_cli(monkeypatch, capsys, "validate", url)[0] == 0
+    assert run_vo_data(monkeypatch, capsys, "validate", url)[0] == 0
 
     g = zarr.open_group(str(url / "Fixture/Data_easy/P000"), mode="r+")
     depth = g["depth_m"][:]
@@ -283,7 +263,7 @@ def test_validate_catches_each_fault(tmp_path, monkeypatch, capsys):
     zarr.open_group(str(url / "Fixture/Data_easy/P001"), mode="r+").attrs["complete"] = False
     (url / "Fixture/Data_easy/P001/flow_mask/c/2/0/0").unlink()  # a lost chunk (frames 4-5)
 
-    code, out, _ = run_cli(monkeypatch, capsys, "validate", url)
+    code, out, _ = run_vo_data(monkeypatch, capsys, "validate", url)
     assert code == 1
     lines = out.strip().splitlines()
     assert len(lines) == 7, lines
@@ -303,7 +283,7 @@ def test_validate_catches_wrong_shapes(tmp_path, monkeypatch, capsys):
     g = zarr.open_group(str(url / "Fixture/Data_easy/P000"), mode="r+")
     g.create_array("flow_mask", shape=(4, 8, 8), dtype="uint8", overwrite=True)  # T instead of T-1
     g.create_array("images/blur", shape=(3, 8, 8), dtype="uint8", attributes={"complete": True})
-    code, out, _ = run_cli(monkeypatch, capsys, "validate", url)
+    code, out, _ = run_vo_data(monkeypatch, capsys, "validate", url)
     assert code == 1
     assert "flow_mask: is (4, 8, 8) uint8; expected (3, 8, 8) uint8" in out
     assert "images/blur: 3 frames; expected T = 4" in out

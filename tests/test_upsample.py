@@ -3,11 +3,8 @@ SIGKILL and rerun, two workers, bounded memory, bad inputs through the CLI."""
 
 from __future__ import annotations
 
-import os
-import signal
 import subprocess
 import sys
-import time
 import tracemalloc
 from pathlib import Path
 
@@ -15,25 +12,13 @@ import numpy as np
 import pytest
 import zarr
 
+from conftest import run_vo_data, sigkill_when, tree_bytes
 from vo_data import geometry as g
 from vo_data import render, store
-from vo_data.cli import main
 from vo_data.stages.upsample import UpsampleConfig, stage_config, upsample
 
 VO_DATA = str(Path(sys.executable).with_name("vo-data"))
 BASE = ("rgb", "depth_m", "flow_px", "flow_mask", "T_world_cam", "stamp_s")
-
-
-def run_cli(monkeypatch, capsys, *args):
-    monkeypatch.setattr(sys, "argv", ["vo-data", *map(str, args)])
-    with pytest.raises(SystemExit) as e:
-        main()
-    out, err = capsys.readouterr()
-    return e.value.code or 0, out, err
-
-
-def tree_bytes(root: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 def write_plane_store(url: Path, frames: int, size: int = 32, keys=("Plane/Data_easy/P000",),
@@ -164,12 +149,7 @@ def test_sigkill_then_rerun_equals_uninterrupted(tmp_path):
                    capture_output=True)
     proc = subprocess.Popen([VO_DATA, "upsample", src, str(url), "--rate-hz", "40"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + 120
-    while not _killable(url) and proc.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.002)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL, "upsample finished before it could be killed"
+    assert sigkill_when(proc, lambda: _killable(url)), "upsample finished before it could be killed"
     groups = _groups(url)
     at_kill = sorted(k for k, done in groups.items() if done)
     assert len(at_kill) < 3 and not all(groups.values()), groups  # one group cut part way
@@ -224,7 +204,7 @@ def _one_error_line(err: str, *needles: str) -> None:
                                           ("5", "below the source rate 10")])
 def test_bad_rate(tmp_path, monkeypatch, capsys, rate, needle):
     src = write_plane_store(tmp_path / "in.zarr", frames=3)
-    code, _, err = run_cli(monkeypatch, capsys, "upsample", src, tmp_path / "out.zarr", "--rate-hz", rate)
+    code, _, err = run_vo_data(monkeypatch, capsys, "upsample", src, tmp_path / "out.zarr", "--rate-hz", rate)
     assert code == 2
     _one_error_line(err, needle)
     assert not (tmp_path / "out.zarr").exists()  # nothing written
@@ -232,8 +212,8 @@ def test_bad_rate(tmp_path, monkeypatch, capsys, rate, needle):
 
 def test_missing_and_incomplete_trajectories(tmp_path, monkeypatch, capsys):
     src = write_plane_store(tmp_path / "in.zarr", frames=3)
-    code, _, err = run_cli(monkeypatch, capsys, "upsample", src, tmp_path / "o1.zarr",
-                           "--trajectory", "Plane/Data_easy/P999")
+    code, _, err = run_vo_data(monkeypatch, capsys, "upsample", src, tmp_path / "o1.zarr",
+                               "--trajectory", "Plane/Data_easy/P999")
     assert code == 2
     _one_error_line(err, "no trajectory 'Plane/Data_easy/P999'")
     root = store.open_store(src, "r+")  # a trajectory a convert run left unfinished
@@ -241,7 +221,7 @@ def test_missing_and_incomplete_trajectories(tmp_path, monkeypatch, capsys):
         "rate_hz": 10.0, "width": 32, "height": 32, "K": g.intrinsics_matrix(32, 32).tolist(),
         "camera": "lcam_front", "world_frame": "ned", "camera_axes": "opencv", "source": "x"},
         store.base_arrays(3, 32, 32))
-    code, out, err = run_cli(monkeypatch, capsys, "upsample", src, tmp_path / "o2.zarr")
+    code, out, err = run_vo_data(monkeypatch, capsys, "upsample", src, tmp_path / "o2.zarr")
     assert code == 2
     _one_error_line(err, "Plane/Data_easy/P001: source trajectory is incomplete")
     assert "1 upsampled" in out  # the complete one is still done
@@ -251,27 +231,28 @@ def test_missing_and_incomplete_trajectories(tmp_path, monkeypatch, capsys):
 def test_other_schema_version_and_other_bad_stores(tmp_path, monkeypatch, capsys):
     src = write_plane_store(tmp_path / "in.zarr", frames=3)
     zarr.open_group(src, mode="r+").update_attributes({"schema_version": 99})
-    code, _, err = run_cli(monkeypatch, capsys, "upsample", src, tmp_path / "out.zarr")
+    code, _, err = run_vo_data(monkeypatch, capsys, "upsample", src, tmp_path / "out.zarr")
     assert code == 2
     _one_error_line(err, "schema_version 99", "expected schema_version 1")
-    code, _, err = run_cli(monkeypatch, capsys, "upsample", tmp_path / "nope.zarr", tmp_path / "out.zarr")
+    code, _, err = run_vo_data(monkeypatch, capsys, "upsample", tmp_path / "nope.zarr", tmp_path / "out.zarr")
     assert code == 2
     _one_error_line(err, "store not found")
     good = write_plane_store(tmp_path / "good.zarr", frames=3)
-    code, _, err = run_cli(monkeypatch, capsys, "upsample", good, good)
+    code, _, err = run_vo_data(monkeypatch, capsys, "upsample", good, good)
     assert code == 2
     _one_error_line(err, "OUT_STORE is IN_STORE")
-    code, _, err = run_cli(monkeypatch, capsys, "upsample", good, src)  # OUT of another schema
+    code, _, err = run_vo_data(monkeypatch, capsys, "upsample", good, src)  # OUT of another schema
     assert code == 2
     _one_error_line(err, "schema_version 99")
 
 
 def test_cli_help_and_success(tmp_path, monkeypatch, capsys):
-    code, out, _ = run_cli(monkeypatch, capsys, "upsample", "--help")
+    code, out, _ = run_vo_data(monkeypatch, capsys, "upsample", "--help")
     assert code == 0 and "--rate-hz" in out and "--scheduler" in out
     src = write_plane_store(tmp_path / "in.zarr", frames=3)
-    code, out, err = run_cli(monkeypatch, capsys, "upsample", src, tmp_path / "out.zarr", "--rate-hz", "20")
+    code, out, err = run_vo_data(monkeypatch, capsys, "upsample", src, tmp_path / "out.zarr",
+                                 "--rate-hz", "20")
     assert code == 0, err
     assert "1 upsampled to 20 Hz" in out
-    code, out, _ = run_cli(monkeypatch, capsys, "validate", tmp_path / "out.zarr")
+    code, out, _ = run_vo_data(monkeypatch, capsys, "validate", tmp_path / "out.zarr")
     assert code == 0, out

@@ -5,8 +5,6 @@ Heavy imports happen inside the commands so that ``--help`` stays instant.
 
 from __future__ import annotations
 
-import sys
-
 import typer
 
 from vo_data import __version__
@@ -45,10 +43,7 @@ def convert(
             raise UserError(f"--intrinsics {intrinsics!r}: {len(values)} values; expected four: fx,fy,cx,cy")
     cfg = ConvertConfig(rate_hz=rate_hz, intrinsics=values, chunk_frames=chunk_frames, camera=camera)
     report = run_convert(raw_root, store, cfg, workers=workers, scheduler=scheduler)
-    for f in report.failures:
-        print(f"vo-data: error: {f.error}", file=sys.stderr)
-    print(f"{store}: {report.count('converted')} converted, {report.count('skipped')} already complete, "
-          f"{report.count('failed')} failed")
+    report.print_summary(store)
     if report.failures:
         raise typer.Exit(UserError.exit_code)
 
@@ -121,10 +116,7 @@ def augment(
     cfg = AugmentConfig(regimes=parse_regimes(regime), exposure_ms=exposure_ms,
                         noise_sigma=noise_sigma, gamma=gamma, seed=seed, interpolation=interpolation)
     report = run_augment(store, cfg, force=force, workers=workers, scheduler=scheduler)
-    for f in report.failures:
-        print(f"vo-data: error: {f.error}", file=sys.stderr)
-    print(f"{store}: {report.count('augmented')} augmented, {report.count('skipped')} already complete, "
-          f"{report.count('failed')} failed")
+    report.print_summary(store)
     if report.failures:
         raise typer.Exit(UserError.exit_code)
 
@@ -187,10 +179,7 @@ def upsample(
     cfg = UpsampleConfig(rate_hz=rate_hz)
     report = run_upsample(in_store, out_store, cfg, trajectories=trajectory or None,
                           workers=workers, scheduler=scheduler)
-    for f in report.failures:
-        print(f"vo-data: error: {f.error}", file=sys.stderr)
-    print(f"{out_store}: {report.count('upsampled')} upsampled to {rate_hz:g} Hz, "
-          f"{report.count('skipped')} already complete, {report.count('failed')} failed")
+    report.print_summary(out_store, f" to {rate_hz:g} Hz")
     if report.failures:
         raise typer.Exit(UserError.exit_code)
 

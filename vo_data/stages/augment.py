@@ -28,7 +28,7 @@ computed from it, e.g. embeddings).
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -41,8 +41,11 @@ from vo_data.config import check_choice, check_range, config_to_dict
 from vo_data.errors import UserError
 from vo_data.noise import frame_rng, gamma_noise
 from vo_data.regimes import Regime
+from vo_data.stages.runner import (FAILED, SKIPPED, Outcome, StageReport, complete_group, resolve_url,
+                                   run_stage, runs_serially)
 
 STAGE = "augment"
+DONE = "augmented"
 #: Bump when anything changes the bytes a stream gets for the same parameters.
 AUGMENT_VERSION = 1
 GRAY_CONVERSION = "cv2.COLOR_RGB2GRAY"
@@ -126,31 +129,6 @@ class AugmentTask:
     single_thread: bool = False  # one OpenCV thread (a dask worker; parallelism is over tasks)
 
 
-@dataclass(frozen=True)
-class AugmentOutcome:
-    """What happened to one trajectory: ``status`` is augmented, skipped or failed."""
-
-    key: str
-    status: str
-    frames: int = 0
-    built: tuple[str, ...] = ()
-    error: str = ""
-
-
-@dataclass
-class AugmentReport:
-    """The outcome of a whole run, in trajectory order."""
-
-    outcomes: list[AugmentOutcome] = field(default_factory=list)
-
-    @property
-    def failures(self) -> list[AugmentOutcome]:
-        return [o for o in self.outcomes if o.status == "failed"]
-
-    def count(self, status: str) -> int:
-        return sum(o.status == status for o in self.outcomes)
-
-
 def augment_frames(rgb: np.ndarray, flows: np.ndarray, masks: np.ndarray, first_flow: int,
                    frames: range, total_frames: int, rate_hz: float, key: str,
                    config: AugmentConfig) -> dict[Regime, np.ndarray]:
@@ -216,7 +194,7 @@ def _plan(group, task: AugmentTask) -> list[Regime]:
     return todo
 
 
-def augment_trajectory(task: AugmentTask, progress: Callable[[int], None] | None = None) -> AugmentOutcome:
+def augment_trajectory(task: AugmentTask, progress: Callable[[int], None] | None = None) -> Outcome:
     """Build the missing regime streams of one trajectory (a task for :func:`run_tasks`).
 
     Returns a failed outcome (with the one-line message) for a UserError instead of raising, so
@@ -225,19 +203,15 @@ def augment_trajectory(task: AugmentTask, progress: Callable[[int], None] | None
     if task.single_thread:
         cv2.setNumThreads(1)
     try:
-        root = store.open_store(task.store_url, "r+")
-        group = store.trajectory_group(root, task.key)
-        if not store.is_complete(group):
-            raise UserError(f"{task.store_url}/{task.key}: trajectory is incomplete; expected a "
-                            "complete one (rerun the stage that writes it)")
+        group = complete_group(task.store_url, task.key, "r+")
         t = int(group["rgb"].shape[0])
         todo = _plan(group, task)
         if not todo:
-            return AugmentOutcome(task.key, "skipped", t)
+            return Outcome(task.key, SKIPPED, t)
         _build(group, task, todo, progress)
-        return AugmentOutcome(task.key, "augmented", t, tuple(r.value for r in todo))
+        return Outcome(task.key, DONE, t, built=tuple(r.value for r in todo))
     except UserError as e:
-        return AugmentOutcome(task.key, "failed", 0, error=str(e))
+        return Outcome(task.key, FAILED, 0, str(e))
 
 
 def _build(group, task: AugmentTask, todo: list[Regime], progress: Callable[[int], None] | None) -> None:
@@ -271,26 +245,8 @@ def _build(group, task: AugmentTask, todo: list[Regime], progress: Callable[[int
     store.append_stage(group, STAGE, record, __version__)
 
 
-def _progress_bar():
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-    console = Console(stderr=True)
-    return Progress(TextColumn("augment"), BarColumn(), MofNCompleteColumn(), TextColumn("frames"),
-                    TimeRemainingColumn(), console=console, disable=not console.is_terminal, transient=True)
-
-
-def _check_url(store_url: str, workers: int, scheduler: str | None) -> str:
-    if store_url.startswith("memory://") and (workers > 1 or scheduler):
-        raise UserError(f"{store_url}: a memory:// store lives in one process; expected --workers 1 "
-                        "without --scheduler, or a path/URL every worker can reach")
-    if "://" not in store_url:
-        return str(Path(store_url).resolve())  # workers may run elsewhere: no relative paths
-    return store_url
-
-
 def augment(store_url: str | Path, config: AugmentConfig = AugmentConfig(), *, force: bool = False,
-            workers: int = 1, scheduler: str | None = None, show_progress: bool = True) -> AugmentReport:
+            workers: int = 1, scheduler: str | None = None, show_progress: bool = True) -> StageReport:
     """Add the regime streams of ``config`` to every complete trajectory of the store.
 
     Returns the per-trajectory outcomes; the caller decides how to report failures (the CLI
@@ -299,27 +255,14 @@ def augment(store_url: str | Path, config: AugmentConfig = AugmentConfig(), *, f
     Raises:
         UserError: ``store_url`` is not a store, or it has no complete trajectory.
     """
-    from vo_data.parallel import run_tasks
-
-    url = _check_url(str(store_url), workers, scheduler)
+    url = resolve_url(str(store_url), workers, scheduler)
     root = store.open_store(url, "r+")  # also drops stale consolidated metadata before any worker writes
     keys = store.list_trajectories(root)
     if not keys:
         raise UserError(f"{store_url}: no complete trajectory; expected a store written by "
                         "`vo-data convert` or `vo-data upsample`")
     totals = [int(root[k]["rgb"].shape[0]) for k in keys]
-    serial = scheduler is None and (workers == 1 or len(keys) <= 1)
+    serial = runs_serially(workers, scheduler, len(keys))
     tasks = [AugmentTask(k, url, config, force, single_thread=not serial) for k in keys]
-    report = AugmentReport()
-    with _progress_bar() as bar:
-        bar_id = bar.add_task("augment", total=sum(totals) or None, visible=show_progress)
-
-        def on_done(i: int, outcome: AugmentOutcome) -> None:
-            if not serial or outcome.status != "augmented":
-                bar.advance(bar_id, totals[i])
-
-        outcomes = run_tasks(augment_trajectory, tasks, workers=workers, scheduler=scheduler,
-                             on_done=on_done, progress=lambda n: bar.advance(bar_id, n))
-    report.outcomes = list(outcomes)
-    store.consolidate(url)
-    return report
+    return run_stage(augment_trajectory, tasks, totals, stage=STAGE, done=DONE, store_url=url,
+                     workers=workers, scheduler=scheduler, show_progress=show_progress)

@@ -20,7 +20,7 @@ incomplete, and the run exits non-zero. Fix the file and rerun: only the failed 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -31,6 +31,8 @@ from vo_data import __version__, store
 from vo_data.config import check_range, config_to_dict
 from vo_data.errors import UserError
 from vo_data.geometry import intrinsics_from_values, intrinsics_matrix, ned_body_to_opencv
+from vo_data.stages.runner import (FAILED, SKIPPED, Outcome, StageReport, finished_frames, resolve_url,
+                                   run_stage)
 from vo_data.tartanair import (
     DEFAULT_CAMERA,
     RawTrajectory,
@@ -43,6 +45,7 @@ from vo_data.tartanair import (
 )
 
 STAGE = "convert"
+DONE = "converted"
 
 
 @dataclass(frozen=True)
@@ -84,30 +87,6 @@ class ConvertTask:
     config: ConvertConfig
 
 
-@dataclass(frozen=True)
-class TrajectoryOutcome:
-    """What happened to one trajectory: ``status`` is converted, skipped or failed."""
-
-    key: str
-    status: str
-    frames: int = 0
-    error: str = ""
-
-
-@dataclass
-class ConvertReport:
-    """The outcome of a whole run, in trajectory order."""
-
-    outcomes: list[TrajectoryOutcome] = field(default_factory=list)
-
-    @property
-    def failures(self) -> list[TrajectoryOutcome]:
-        return [o for o in self.outcomes if o.status == "failed"]
-
-    def count(self, status: str) -> int:
-        return sum(o.status == status for o in self.outcomes)
-
-
 def stage_config(config: ConvertConfig) -> dict:
     """The JSON config recorded in the ``stages`` attr (everything that affects the bytes)."""
     return config_to_dict(config)
@@ -143,7 +122,7 @@ def _quiet_opencv() -> None:
     cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
 
 
-def convert_trajectory(task: ConvertTask, progress: Callable[[int], None] | None = None) -> TrajectoryOutcome:
+def convert_trajectory(task: ConvertTask, progress: Callable[[int], None] | None = None) -> Outcome:
     """Convert one raw trajectory into its group of the store (a task for :func:`run_tasks`).
 
     Returns a failed outcome (with the one-line message) for a UserError instead of raising, so
@@ -153,19 +132,13 @@ def convert_trajectory(task: ConvertTask, progress: Callable[[int], None] | None
     _quiet_opencv()
     try:
         root = store.open_store(task.store_url, "r+")
-        if store.has_trajectory(root, traj.key):
-            group = root[traj.key]
-            if store.is_complete(group):
-                done = store.stage_record(group, STAGE)
-                if done is not None and done.get("config") != stage_config(cfg):
-                    raise UserError(f"{task.store_url}/{traj.key}: already converted with "
-                                    f"{done.get('config')}; expected the same options as now "
-                                    f"({stage_config(cfg)}); use a new store to convert differently")
-                return TrajectoryOutcome(traj.key, "skipped", int(group["stamp_s"].shape[0]))
-        n = _write_trajectory(root, traj, cfg, progress)
-        return TrajectoryOutcome(traj.key, "converted", n)
+        t = finished_frames(root, traj.key, STAGE, stage_config(cfg), f"{task.store_url}/{traj.key}",
+                            DONE, "use a new store to convert differently")
+        if t is not None:
+            return Outcome(traj.key, SKIPPED, t)
+        return Outcome(traj.key, DONE, _write_trajectory(root, traj, cfg, progress))
     except UserError as e:
-        return TrajectoryOutcome(traj.key, "failed", 0, str(e))
+        return Outcome(traj.key, FAILED, 0, str(e))
 
 
 def _write_trajectory(root: zarr.Group, traj: RawTrajectory, cfg: ConvertConfig,
@@ -219,26 +192,8 @@ def _write_trajectory(root: zarr.Group, traj: RawTrajectory, cfg: ConvertConfig,
     return t
 
 
-def _progress_bar():
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-    console = Console(stderr=True)
-    return Progress(TextColumn("convert"), BarColumn(), MofNCompleteColumn(), TextColumn("frames"),
-                    TimeRemainingColumn(), console=console, disable=not console.is_terminal, transient=True)
-
-
-def _check_url(store_url: str, workers: int, scheduler: str | None) -> str:
-    if store_url.startswith("memory://") and (workers > 1 or scheduler):
-        raise UserError(f"{store_url}: a memory:// store lives in one process; expected --workers 1 "
-                        "without --scheduler, or a path/URL every worker can reach")
-    if "://" not in store_url:
-        return str(Path(store_url).resolve())  # workers may run elsewhere: no relative paths
-    return store_url
-
-
 def convert(raw_root: str | Path, store_url: str | Path, config: ConvertConfig = ConvertConfig(), *,
-            workers: int = 1, scheduler: str | None = None, show_progress: bool = True) -> ConvertReport:
+            workers: int = 1, scheduler: str | None = None, show_progress: bool = True) -> StageReport:
     """Convert every trajectory under ``raw_root`` into the store at ``store_url``.
 
     ``raw_root`` may be a root of environments, one environment, one ``Data_*`` folder or one
@@ -248,9 +203,7 @@ def convert(raw_root: str | Path, store_url: str | Path, config: ConvertConfig =
     Raises:
         UserError: no trajectories under ``raw_root``, or ``store_url`` is not a usable store.
     """
-    from vo_data.parallel import run_tasks
-
-    url = _check_url(str(store_url), workers, scheduler)
+    url = resolve_url(str(store_url), workers, scheduler)
     trajs = discover_trajectories(Path(raw_root), camera=config.camera, validate=False)
     root = store.create_store(url)  # also drops stale consolidated metadata before any worker writes
     store.require_parents(root, [t.key for t in trajs])
@@ -262,17 +215,5 @@ def convert(raw_root: str | Path, store_url: str | Path, config: ConvertConfig =
             totals.append(t.frame_count())
         except UserError:
             totals.append(0)
-    report = ConvertReport()
-    with _progress_bar() as bar:
-        bar_id = bar.add_task("convert", total=sum(totals) or None, visible=show_progress)
-        serial = scheduler is None and (workers == 1 or len(tasks) <= 1)
-
-        def on_done(i: int, outcome: TrajectoryOutcome) -> None:
-            if not serial or outcome.status != "converted":
-                bar.advance(bar_id, totals[i])
-
-        outcomes = run_tasks(convert_trajectory, tasks, workers=workers, scheduler=scheduler,
-                             on_done=on_done, progress=lambda n: bar.advance(bar_id, n))
-    report.outcomes = list(outcomes)
-    store.consolidate(url)
-    return report
+    return run_stage(convert_trajectory, tasks, totals, stage=STAGE, done=DONE, store_url=url,
+                     workers=workers, scheduler=scheduler, show_progress=show_progress)

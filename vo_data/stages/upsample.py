@@ -29,8 +29,11 @@ from vo_data import __version__, store
 from vo_data.config import check_range, config_to_dict
 from vo_data.errors import UserError
 from vo_data.render import RenderConfig
+from vo_data.stages.runner import (FAILED, SKIPPED, Outcome, StageReport, complete_group, finished_frames,
+                                   resolve_url, run_stage, runs_serially)
 
 STAGE = "upsample"
+DONE = "upsampled"
 #: Bump when anything changes the bytes a trajectory gets for the same config.
 UPSAMPLE_VERSION = 1
 #: Relative slack when comparing the requested rate with the source rate.
@@ -67,30 +70,6 @@ class UpsampleTask:
     out_url: str
     config: UpsampleConfig
     single_thread: bool = False  # one OpenCV thread (a dask worker; parallelism is over tasks)
-
-
-@dataclass(frozen=True)
-class UpsampleOutcome:
-    """What happened to one trajectory: ``status`` is upsampled, skipped or failed."""
-
-    key: str
-    status: str
-    frames: int = 0
-    error: str = ""
-
-
-@dataclass
-class UpsampleReport:
-    """The outcome of a whole run, in trajectory order."""
-
-    outcomes: list[UpsampleOutcome] = field(default_factory=list)
-
-    @property
-    def failures(self) -> list[UpsampleOutcome]:
-        return [o for o in self.outcomes if o.status == "failed"]
-
-    def count(self, status: str) -> int:
-        return sum(o.status == status for o in self.outcomes)
 
 
 class _ChunkReader:
@@ -145,7 +124,7 @@ def check_rate(rate_hz: float, src_rate_hz: float, where: str) -> None:
                         f"{where}; expected a rate >= {src_rate_hz:g} Hz (upsampling only)")
 
 
-def upsample_trajectory(task: UpsampleTask, progress: Callable[[int], None] | None = None) -> UpsampleOutcome:
+def upsample_trajectory(task: UpsampleTask, progress: Callable[[int], None] | None = None) -> Outcome:
     """Re-render one trajectory into the output store (a task for :func:`run_tasks`).
 
     Returns a failed outcome (with the one-line message) for a UserError instead of raising, so
@@ -156,27 +135,17 @@ def upsample_trajectory(task: UpsampleTask, progress: Callable[[int], None] | No
 
         cv2.setNumThreads(1)
     try:
-        src_root = store.open_store(task.in_url, "r")
-        src = store.trajectory_group(src_root, task.key)
+        src = complete_group(task.in_url, task.key, "r", what="source trajectory")
         where = f"{task.in_url}/{task.key}"
-        if not store.is_complete(src):
-            raise UserError(f"{where}: source trajectory is incomplete; expected a complete one "
-                            "(rerun the stage that writes it)")
         check_rate(task.config.rate_hz, source_rate(src, where), where)
         out_root = store.open_store(task.out_url, "r+")
-        if store.has_trajectory(out_root, task.key):
-            group = out_root[task.key]
-            if store.is_complete(group):
-                done = store.stage_record(group, STAGE)
-                if done is not None and done.get("config") != stage_config(task.config):
-                    raise UserError(f"{task.out_url}/{task.key}: already upsampled with "
-                                    f"{done.get('config')}; expected the same options as now "
-                                    f"({stage_config(task.config)}); use a new OUT store")
-                return UpsampleOutcome(task.key, "skipped", int(group["stamp_s"].shape[0]))
-        n = _write(src, out_root, task, progress)
-        return UpsampleOutcome(task.key, "upsampled", n)
+        t = finished_frames(out_root, task.key, STAGE, stage_config(task.config),
+                            f"{task.out_url}/{task.key}", DONE, "use a new OUT store")
+        if t is not None:
+            return Outcome(task.key, SKIPPED, t)
+        return Outcome(task.key, DONE, _write(src, out_root, task, progress))
     except UserError as e:
-        return UpsampleOutcome(task.key, "failed", 0, str(e))
+        return Outcome(task.key, FAILED, 0, str(e))
 
 
 def _write(src, out_root, task: UpsampleTask, progress: Callable[[int], None] | None) -> int:
@@ -223,27 +192,9 @@ def _write(src, out_root, task: UpsampleTask, progress: Callable[[int], None] | 
     return t
 
 
-def _progress_bar():
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-    console = Console(stderr=True)
-    return Progress(TextColumn("upsample"), BarColumn(), MofNCompleteColumn(), TextColumn("frames"),
-                    TimeRemainingColumn(), console=console, disable=not console.is_terminal, transient=True)
-
-
-def _check_url(url: str, workers: int, scheduler: str | None) -> str:
-    if url.startswith("memory://") and (workers > 1 or scheduler):
-        raise UserError(f"{url}: a memory:// store lives in one process; expected --workers 1 "
-                        "without --scheduler, or a path/URL every worker can reach")
-    if "://" not in url:
-        return str(Path(url).resolve())  # workers may run elsewhere: no relative paths
-    return url
-
-
 def upsample(in_url: str | Path, out_url: str | Path, config: UpsampleConfig = UpsampleConfig(), *,
              trajectories: list[str] | None = None, workers: int = 1, scheduler: str | None = None,
-             show_progress: bool = True) -> UpsampleReport:
+             show_progress: bool = True) -> StageReport:
     """Re-render trajectories of the store at ``in_url`` at ``config.rate_hz`` into ``out_url``.
 
     Args:
@@ -256,10 +207,8 @@ def upsample(in_url: str | Path, out_url: str | Path, config: UpsampleConfig = U
             trajectory to do, a requested trajectory is missing, or the rate is below a source
             trajectory's rate (checked for all before anything is written).
     """
-    from vo_data.parallel import run_tasks
-
-    src_url = _check_url(str(in_url), workers, scheduler)
-    dst_url = _check_url(str(out_url), workers, scheduler)
+    src_url = resolve_url(str(in_url), workers, scheduler)
+    dst_url = resolve_url(str(out_url), workers, scheduler)
     if src_url == dst_url:
         raise UserError(f"{out_url}: OUT_STORE is IN_STORE; expected a new store for the "
                         f"{config.rate_hz:g} Hz trajectories")
@@ -277,7 +226,7 @@ def upsample(in_url: str | Path, out_url: str | Path, config: UpsampleConfig = U
         if store.is_complete(g):
             check_rate(config.rate_hz, source_rate(g, f"{in_url}/{k}"), f"{in_url}/{k}")
     store.create_store(dst_url)  # also drops stale consolidated metadata before any worker writes
-    serial = scheduler is None and (workers == 1 or len(keys) <= 1)
+    serial = runs_serially(workers, scheduler, len(keys))
     tasks = [UpsampleTask(k, src_url, dst_url, config, single_thread=not serial) for k in keys]
     totals = []
     for k in keys:
@@ -287,16 +236,5 @@ def upsample(in_url: str | Path, out_url: str | Path, config: UpsampleConfig = U
             totals.append(int(np.floor((stamps[-1] - stamps[0]) * config.rate_hz + 1e-6)) + 1)
         except (KeyError, IndexError):
             totals.append(0)
-    report = UpsampleReport()
-    with _progress_bar() as bar:
-        bar_id = bar.add_task("upsample", total=sum(totals) or None, visible=show_progress)
-
-        def on_done(i: int, outcome: UpsampleOutcome) -> None:
-            if not serial or outcome.status != "upsampled":
-                bar.advance(bar_id, totals[i])
-
-        outcomes = run_tasks(upsample_trajectory, tasks, workers=workers, scheduler=scheduler,
-                             on_done=on_done, progress=lambda n: bar.advance(bar_id, n))
-    report.outcomes = list(outcomes)
-    store.consolidate(dst_url)
-    return report
+    return run_stage(upsample_trajectory, tasks, totals, stage=STAGE, done=DONE, store_url=dst_url,
+                     workers=workers, scheduler=scheduler, show_progress=show_progress)

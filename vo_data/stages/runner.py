@@ -1,0 +1,161 @@
+"""What the per-trajectory stages (convert, upsample, augment) share: running their tasks and
+reporting the outcome.
+
+A stage builds one picklable task record per trajectory and a module-level task function that
+returns an :class:`Outcome` (a failed one, with its one-line message, for a UserError, so the other
+trajectories carry on). :func:`run_stage` runs the tasks through :func:`vo_data.parallel.run_tasks`
+under one rich progress bar counted in frames, collects the outcomes in task order and writes the
+store's consolidated metadata; :meth:`StageReport.print_summary` is the CLI's closing output.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from vo_data import store
+from vo_data.errors import UserError
+
+SKIPPED = "skipped"
+FAILED = "failed"
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What happened to one trajectory.
+
+    Attributes:
+        key: trajectory key ``env/difficulty/name``.
+        status: the stage's done word (``converted``, ``upsampled``, ``augmented``), ``skipped``
+            (already complete with the same config) or ``failed``.
+        frames: T of the trajectory (0 when failed).
+        error: the one-line message of a failure.
+        built: the arrays a task built, where a stage builds only some (augment's streams).
+    """
+
+    key: str
+    status: str
+    frames: int = 0
+    error: str = ""
+    built: tuple[str, ...] = ()
+
+
+@dataclass
+class StageReport:
+    """The outcomes of a whole run, in trajectory order; ``done`` is the stage's done word."""
+
+    done: str
+    outcomes: list[Outcome] = field(default_factory=list)
+
+    @property
+    def failures(self) -> list[Outcome]:
+        return [o for o in self.outcomes if o.status == FAILED]
+
+    def count(self, status: str) -> int:
+        return sum(o.status == status for o in self.outcomes)
+
+    def print_summary(self, where: str, detail: str = "") -> None:
+        """Each failure's message as a ``vo-data: error:`` line on stderr, then one stdout line
+        ``WHERE: N <done><detail>, M already complete, K failed``."""
+        import sys
+
+        for f in self.failures:
+            print(f"vo-data: error: {f.error}", file=sys.stderr)
+        print(f"{where}: {self.count(self.done)} {self.done}{detail}, {self.count(SKIPPED)} already "
+              f"complete, {self.count(FAILED)} failed")
+
+
+def runs_serially(workers: int, scheduler: str | None, n_tasks: int) -> bool:
+    """Whether :func:`vo_data.parallel.run_tasks` runs the tasks in this process (no dask)."""
+    return scheduler is None and (workers == 1 or n_tasks <= 1)
+
+
+def resolve_url(url: str, workers: int, scheduler: str | None) -> str:
+    """A store URL every worker can open: local paths made absolute (workers may run elsewhere).
+
+    Raises:
+        UserError: a ``memory://`` store with several workers or a scheduler (it lives in one process).
+    """
+    if url.startswith("memory://") and (workers > 1 or scheduler):
+        raise UserError(f"{url}: a memory:// store lives in one process; expected --workers 1 "
+                        "without --scheduler, or a path/URL every worker can reach")
+    if "://" not in url:
+        return str(Path(url).resolve())
+    return url
+
+
+def complete_group(url: str, key: str, mode: str = "r", what: str = "trajectory"):
+    """Trajectory group ``key`` of the store at ``url``, which a stage reads as its input.
+
+    Raises:
+        UserError: no store, no such trajectory, or the trajectory is incomplete.
+    """
+    group = store.trajectory_group(store.open_store(url, mode), key)
+    if not store.is_complete(group):
+        raise UserError(f"{url}/{key}: {what} is incomplete; expected a complete one (rerun the "
+                        "stage that writes it)")
+    return group
+
+
+def finished_frames(root, key: str, stage: str, config: dict, where: str, done: str,
+                    hint: str) -> int | None:
+    """T of trajectory ``key`` of ``root`` when it is complete with this stage's ``config`` (skip
+    it); None when it is missing or incomplete (write it from scratch).
+
+    Raises:
+        UserError: the trajectory is complete and ``stage`` recorded another config there (message
+            ``WHERE: already <done> with ...; expected the same options as now (...); <hint>``).
+    """
+    if not store.has_trajectory(root, key):
+        return None
+    group = root[key]
+    if not store.is_complete(group):
+        return None
+    record = store.stage_record(group, stage)
+    if record is not None and record.get("config") != config:
+        raise UserError(f"{where}: already {done} with {record.get('config')}; expected the same "
+                        f"options as now ({config}); {hint}")
+    return int(group["stamp_s"].shape[0])
+
+
+def _progress_bar(label: str):
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    console = Console(stderr=True)
+    return Progress(TextColumn(label), BarColumn(), MofNCompleteColumn(), TextColumn("frames"),
+                    TimeRemainingColumn(), console=console, disable=not console.is_terminal, transient=True)
+
+
+def run_stage(fn: Callable[..., Outcome], tasks: Sequence[Any], totals: Sequence[int], *, stage: str,
+              done: str, store_url: str, workers: int = 1, scheduler: str | None = None,
+              show_progress: bool = True) -> StageReport:
+    """Run ``fn`` over ``tasks`` under a progress bar, then consolidate the store at ``store_url``.
+
+    Args:
+        fn: module-level task function ``fn(task, progress=...) -> Outcome`` (see
+            :func:`vo_data.parallel.run_tasks`).
+        tasks: picklable task records, one per trajectory.
+        totals: frames each task writes when it does its work (the bar's total; 0 when unknown).
+        stage: the stage's name (the bar's label).
+        done: the status of a task that did its work. On the serial path such a task advanced the
+            bar frame by frame itself; every other finished task advances it by its total.
+        store_url: the store written to (its consolidated metadata is rewritten at the end).
+        workers, scheduler: as for :func:`vo_data.parallel.run_tasks`.
+        show_progress: show the bar (on a terminal only).
+    """
+    from vo_data.parallel import run_tasks
+
+    serial = runs_serially(workers, scheduler, len(tasks))
+    with _progress_bar(stage) as bar:
+        bar_id = bar.add_task(stage, total=sum(totals) or None, visible=show_progress)
+
+        def on_done(i: int, outcome: Outcome) -> None:
+            if not serial or outcome.status != done:
+                bar.advance(bar_id, totals[i])
+
+        outcomes = run_tasks(fn, tasks, workers=workers, scheduler=scheduler, on_done=on_done,
+                             progress=lambda n: bar.advance(bar_id, n))
+    store.consolidate(store_url)
+    return StageReport(done, list(outcomes))
