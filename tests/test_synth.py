@@ -4,8 +4,13 @@ reprojection, occlusion codes against an independent visibility test, determinis
 from __future__ import annotations
 
 import hashlib
+import json
+import os
+import shutil
 import subprocess
 import sys
+
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -214,6 +219,20 @@ def test_layout_is_tartanair(raw_root):
     assert not any(p.name.startswith(".") for p in (raw_root / ENV / "Data_easy").iterdir())
 
 
+def test_trajectory_folder_holds_exactly_what_a_download_holds(raw_root):
+    for name in ("P000", "P001"):
+        assert sorted(p.name for p in (raw_root / ENV / "Data_easy" / name).iterdir()) == [
+            "depth_lcam_front", "flow_lcam_front", "image_lcam_front", "pose_lcam_front.txt"]
+    assert sorted(p.name for p in raw_root.iterdir()) == [".vo-synth", ENV]
+    assert sorted(p.name for p in (raw_root / ENV).iterdir()) == ["Data_easy"]
+    # the parameters live outside, one record per trajectory
+    records = raw_root / ".vo-synth" / ENV / "Data_easy"
+    assert sorted(p.name for p in records.iterdir()) == ["P000.json", "P001.json"]
+    rec = json.loads((records / "P001.json").read_text())
+    assert {k: rec[k] for k in ("seed", "env", "index", "frames", "size", "rate_hz", "camera")} == {
+        "seed": SEED, "env": ENV, "index": 1, "frames": 6, "size": 64, "rate_hz": 10.0, "camera": "lcam_front"}
+
+
 def test_stored_poses_and_images_equal_the_fixture(raw_root):
     traj = ta.discover_trajectories(raw_root)[1]
     f = fixture(SEED, ENV, 1, 64)
@@ -362,6 +381,97 @@ def test_refuses_to_overwrite_unless_asked(tmp_path):
     foreign.mkdir(parents=True)
     with pytest.raises(UserError, match="not written by vo-data synth"):
         write_synth(tmp_path / "f", SynthConfig(env=ENV, trajectories=1, frames=3, size=32), progress=False)
+
+
+def _die_at(monkeypatch, step: str) -> None:
+    """Make one step of committing trajectory P000 raise KeyboardInterrupt (a kill at that point):
+    ``move_aside`` (the existing folder -> .P000.old), ``record`` (replacing the record file) or
+    ``commit`` (.P000.partial -> P000)."""
+    real_rename, real_replace = Path.rename, os.replace
+
+    def rename(self, target):
+        aside, commit = self.name == "P000", self.name.endswith(".partial")
+        if (step == "move_aside" and aside) or (step == "commit" and commit):
+            raise KeyboardInterrupt
+        return real_rename(self, target)
+
+    def replace(src, dst):
+        if step == "record" and str(dst).endswith("P000.json"):
+            raise KeyboardInterrupt
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(Path, "rename", rename)
+    monkeypatch.setattr(os, "replace", replace)
+
+
+def test_killed_just_before_the_commit_leaves_no_trajectory(tmp_path, monkeypatch, raw_root):
+    root = tmp_path / "k"
+    cfg = SynthConfig(env=ENV, trajectories=1, frames=6, size=64, seed=SEED)
+    with monkeypatch.context() as m:
+        _die_at(m, "commit")
+        with pytest.raises(KeyboardInterrupt):
+            write_synth(root, cfg, progress=False)
+    base = root / ENV / "Data_easy"
+    assert not (base / "P000").exists() and (root / ".vo-synth" / ENV / "Data_easy" / "P000.json").is_file()
+    with pytest.raises(UserError, match="no TartanAirV2 trajectories"):
+        ta.discover_trajectories(root)
+    report = write_synth(root, cfg, progress=False)  # no --overwrite needed: nothing is there
+    assert [p.name for p in report.written] == ["P000"]
+    assert sorted(p.name for p in base.iterdir()) == ["P000"]
+    for rel in ("P000/image_lcam_front/000005_lcam_front.png", "P000/pose_lcam_front.txt"):
+        assert (base / rel).read_bytes() == (raw_root / ENV / "Data_easy" / rel).read_bytes()
+
+
+@pytest.mark.parametrize("step, folder_left", [("move_aside", True), ("record", False), ("commit", False)])
+def test_killed_overwrite_never_pairs_a_folder_with_another_record(step, folder_left, tmp_path, monkeypatch):
+    root = tmp_path / "o"
+    old_cfg = SynthConfig(env=ENV, trajectories=1, frames=3, size=32, seed=SEED)
+    new_cfg = SynthConfig(env=ENV, trajectories=1, frames=4, size=32, seed=SEED, overwrite=True)
+    write_synth(root, old_cfg, progress=False)
+    with monkeypatch.context() as m:
+        _die_at(m, step)
+        with pytest.raises(KeyboardInterrupt):
+            write_synth(root, new_cfg, progress=False)
+    traj = root / ENV / "Data_easy" / "P000"
+    assert traj.exists() == folder_left
+    if folder_left:  # still the 3-frame folder, still described by its own record: skipped as such
+        record = json.loads((root / ".vo-synth" / ENV / "Data_easy" / "P000.json").read_text())
+        assert record["frames"] == ta.discover_trajectories(root)[0].frame_count() == 3
+        assert [p.name for p in write_synth(root, old_cfg, progress=False).skipped] == ["P000"]
+    report = write_synth(root, new_cfg, progress=False)  # the same command again finishes the job
+    assert [p.name for p in report.written] == ["P000"]
+    assert ta.discover_trajectories(root)[0].frame_count() == 4
+    assert sorted(p.name for p in (root / ENV / "Data_easy").iterdir()) == ["P000"]
+    again = SynthConfig(**{**new_cfg.__dict__, "overwrite": False})
+    assert [p.name for p in write_synth(root, again, progress=False).skipped] == ["P000"]
+
+
+def test_folder_without_its_record_is_foreign(tmp_path):
+    root = tmp_path / "r"
+    cfg = SynthConfig(env=ENV, trajectories=1, frames=3, size=32, seed=SEED)
+    write_synth(root, cfg, progress=False)
+    (root / ".vo-synth" / ENV / "Data_easy" / "P000.json").unlink()
+    with pytest.raises(UserError, match="P000.*not written by vo-data synth.*--overwrite"):
+        write_synth(root, cfg, progress=False)
+    report = write_synth(root, SynthConfig(**{**cfg.__dict__, "overwrite": True}), progress=False)
+    assert [p.name for p in report.written] == ["P000"]
+    assert [p.name for p in write_synth(root, cfg, progress=False).skipped] == ["P000"]
+
+
+def test_record_inside_the_folder_from_an_older_version_is_moved_out(tmp_path):
+    root = tmp_path / "legacy"
+    cfg = SynthConfig(env=ENV, trajectories=1, frames=3, size=32, seed=SEED)
+    write_synth(root, cfg, progress=False)
+    records = root / ".vo-synth"
+    traj = root / ENV / "Data_easy" / "P000"
+    (traj / "synth.json").write_bytes((records / ENV / "Data_easy" / "P000.json").read_bytes())
+    shutil.rmtree(records)
+    before = {p.name: p.stat().st_mtime_ns for p in (traj / "image_lcam_front").iterdir()}
+    assert [p.name for p in write_synth(root, cfg, progress=False).skipped] == ["P000"]
+    assert sorted(p.name for p in traj.iterdir()) == [
+        "depth_lcam_front", "flow_lcam_front", "image_lcam_front", "pose_lcam_front.txt"]
+    assert json.loads((records / ENV / "Data_easy" / "P000.json").read_text())["frames"] == 3
+    assert {p.name: p.stat().st_mtime_ns for p in (traj / "image_lcam_front").iterdir()} == before
 
 
 @pytest.mark.parametrize("kw, word", [({"frames": 1}, "frames"), ({"size": 2}, "size"),

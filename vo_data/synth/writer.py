@@ -2,18 +2,26 @@
 
 ``OUT_ROOT/<env>/Data_easy/P000/`` gets ``image_lcam_front/``, ``depth_lcam_front/``,
 ``flow_lcam_front/`` (``000000_000001_flow.png`` ...) and ``pose_lcam_front.txt``, encoded by
-:mod:`vo_data.tartanair`, plus ``synth.json`` (the parameters; the one file a real download lacks,
-ignored by readers). Frame i is rendered at ``t = i / rate_hz`` seconds along the trajectory.
+:mod:`vo_data.tartanair`, and nothing else: a real download looks the same. Frame i is rendered at
+``t = i / rate_hz`` seconds along the trajectory.
 
-Each trajectory is written into a hidden ``.P000.partial`` folder and renamed into place only when
-complete, so an interrupted run never leaves a trajectory that looks finished. Rerunning skips a
-trajectory whose ``synth.json`` matches the requested parameters (same seed, same bytes, so nothing
-to redo) and refuses to touch any other existing trajectory unless ``overwrite`` is set.
+The parameters of each trajectory are recorded outside it, in
+``OUT_ROOT/.vo-synth/<env>/<difficulty>/P000.json`` (hidden: readers skip dot-folders). Rerunning
+skips a trajectory whose record matches the requested parameters (same seed, same bytes, so nothing
+to redo) and refuses to touch any other existing trajectory unless ``overwrite`` is set; a
+trajectory folder without a record is someone else's and refused too.
+
+Each trajectory is written into a hidden ``.P000.partial`` folder next to it and committed in an
+order that a crash at any point cannot turn into a wrong skip: an existing folder is moved aside
+first, then the record is replaced (atomically), then the new folder is renamed into place, then
+the old one removed. At every point either the folder is absent (a rerun writes it) or it is
+present with the record of exactly its contents.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 from dataclasses import dataclass, field
@@ -27,7 +35,10 @@ from vo_data.errors import UserError
 from vo_data.geometry import FLOW_OVER_THRESHOLD, FLOW_VALID
 from vo_data.synth.fixture import SYNTH_VERSION, Fixture, fixture
 
-SYNTH_MARKER = "synth.json"
+#: Hidden folder of OUT_ROOT holding the parameter records, ``<env>/<difficulty>/<traj>.json``.
+RECORD_DIR = ".vo-synth"
+#: Where versions before the records moved out kept them: inside the trajectory (read to migrate).
+LEGACY_RECORD = "synth.json"
 FLOW_MIN_PX = -ta.FLOW_OFFSET / ta.FLOW_SCALE  # the range a uint16 flow PNG can hold
 FLOW_MAX_PX = (65535 - ta.FLOW_OFFSET) / ta.FLOW_SCALE
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
@@ -83,8 +94,8 @@ def trajectory_name(index: int) -> str:
     return f"P{index:03d}"
 
 
-def marker_content(cfg: SynthConfig, index: int) -> dict:
-    """The parameters recorded in a trajectory's ``synth.json`` (everything its bytes depend on)."""
+def synth_record(cfg: SynthConfig, index: int) -> dict:
+    """The parameters recorded for trajectory ``index`` (everything its bytes depend on)."""
     return {"generator": "vo_data.synth", "synth_version": SYNTH_VERSION, "seed": cfg.seed,
             "env": cfg.env, "index": index, "frames": cfg.frames, "size": cfg.size,
             "rate_hz": cfg.rate_hz, "camera": ta.DEFAULT_CAMERA}
@@ -123,19 +134,39 @@ def write_trajectory(fx: Fixture, frames: int, rate_hz: float, folder: Path, on_
             on_frame()
 
 
-def _read_marker(folder: Path) -> dict | None:
+def record_path(out_root: Path, env: str, difficulty: str, name: str) -> Path:
+    """``OUT_ROOT/.vo-synth/<env>/<difficulty>/<name>.json``: the parameter record of one trajectory."""
+    return Path(out_root) / RECORD_DIR / env / difficulty / f"{name}.json"
+
+
+def _read_json(path: Path) -> dict | None:
     try:
-        return json.loads((folder / SYNTH_MARKER).read_text())
+        return json.loads(path.read_text())
     except (OSError, ValueError):
         return None
+
+
+def _write_record(path: Path, record: dict) -> None:
+    """Replace the record at ``path`` atomically (a crash leaves the old one or the new one)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(record, indent=1) + "\n")
+    os.replace(tmp, path)
+
+
+def _existing_record(final: Path, record: Path) -> dict | None:
+    """The record of an existing trajectory folder: its file under RECORD_DIR, else the
+    ``synth.json`` an older version left inside the folder, else None (not written by synth)."""
+    found = _read_json(record)
+    return found if found is not None else _read_json(final / LEGACY_RECORD)
 
 
 def write_synth(out_root: Path, cfg: SynthConfig, progress: bool = True) -> SynthReport:
     """Write ``cfg.trajectories`` fixture trajectories under ``out_root/<env>/<difficulty>/``.
 
     Raises:
-        UserError: a trajectory folder exists with other parameters (or not from synth) and
-            ``cfg.overwrite`` is false; ``out_root`` is a file.
+        UserError: a trajectory folder exists with other parameters (or without a record, so not
+            from synth) and ``cfg.overwrite`` is false; ``out_root`` is a file.
     """
     from rich.progress import (BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn,
                                TimeElapsedColumn, TimeRemainingColumn)
@@ -148,16 +179,25 @@ def write_synth(out_root: Path, cfg: SynthConfig, progress: bool = True) -> Synt
     todo = []
     for i in range(cfg.trajectories):
         final = base / trajectory_name(i)
+        record = record_path(out_root, cfg.env, cfg.difficulty, final.name)
         if final.exists():
-            if _read_marker(final) == marker_content(cfg, i):
+            have = _existing_record(final, record)
+            if have == synth_record(cfg, i):
+                if (final / LEGACY_RECORD).exists():  # an older version's output: move the record out
+                    _write_record(record, have)
+                    (final / LEGACY_RECORD).unlink()
                 report.skipped.append(final)
                 continue
             if not cfg.overwrite:
-                why = "written with other parameters" if _read_marker(final) else "not written by vo-data synth"
+                why = "written with other parameters" if have else "not written by vo-data synth"
                 raise UserError(f"{final}: trajectory exists ({why}); expected a new folder, or pass "
                                 "--overwrite to replace it")
         todo.append(i)
     base.mkdir(parents=True, exist_ok=True)
+    for i in range(cfg.trajectories):  # an interrupted run's leftovers, never a committed state
+        for stale in (base / f".{trajectory_name(i)}.partial", base / f".{trajectory_name(i)}.old"):
+            if stale.exists():
+                shutil.rmtree(stale)
     columns = (SpinnerColumn(), TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                TextColumn("frames"), TextColumn("{task.fields[fps]}"), TimeElapsedColumn(),
                TextColumn("eta"), TimeRemainingColumn())
@@ -167,9 +207,6 @@ def write_synth(out_root: Path, cfg: SynthConfig, progress: bool = True) -> Synt
             final = base / trajectory_name(i)
             partial = base / f".{final.name}.partial"
             old = base / f".{final.name}.old"
-            for stale in (partial, old):
-                if stale.exists():
-                    shutil.rmtree(stale)
             key = f"{cfg.env}/{cfg.difficulty}/{final.name}"
             bar.update(task, description=f"synth {key}")
 
@@ -179,12 +216,12 @@ def write_synth(out_root: Path, cfg: SynthConfig, progress: bool = True) -> Synt
                 bar.update(task, fps=f"{speed:.1f} fr/s" if speed else "")
 
             write_trajectory(fixture(cfg.seed, cfg.env, i, cfg.size), cfg.frames, cfg.rate_hz, partial, tick)
-            (partial / SYNTH_MARKER).write_text(json.dumps(marker_content(cfg, i), indent=1) + "\n")
-            if final.exists():  # --overwrite: swap, then drop the old copy
+            # the order below keeps "folder present => its record describes it" true at every step
+            if final.exists():  # --overwrite: move the old copy aside first
                 final.rename(old)
-                partial.rename(final)
+            _write_record(record_path(out_root, cfg.env, cfg.difficulty, final.name), synth_record(cfg, i))
+            partial.rename(final)
+            if old.exists():
                 shutil.rmtree(old)
-            else:
-                partial.rename(final)
             report.written.append(final)
     return report
