@@ -12,8 +12,10 @@ import pytest
 
 
 def make_fixture_store(root: Path, *, trajectories: int = 2, frames: int = 40, size: int = 96,
-                       rate_hz: float = 10.0, seed: int = 0, env: str = "Fixture") -> str:
-    """Render ``trajectories`` fixture trajectories and return the path of their augmented store."""
+                       rate_hz: float = 10.0, seed: int = 0, env: str = "Fixture",
+                       exposure_ms: float = 12.5, noise_sigma: float = 0.0125) -> str:
+    """Render ``trajectories`` fixture trajectories and return the path of their augmented store
+    (regime streams made with ``exposure_ms`` / ``noise_sigma``)."""
     from vo_data.stages.augment import AugmentConfig, augment
     from vo_data.stages.convert import ConvertConfig, convert
     from vo_data.synth.writer import SynthConfig, write_synth
@@ -23,7 +25,7 @@ def make_fixture_store(root: Path, *, trajectories: int = 2, frames: int = 40, s
     write_synth(root / "raw", SynthConfig(env=env, trajectories=trajectories, frames=frames, size=size,
                                           rate_hz=rate_hz, seed=seed), progress=False)
     convert(root / "raw", store, ConvertConfig(rate_hz=rate_hz), show_progress=False)
-    augment(store, AugmentConfig(), show_progress=False)
+    augment(store, AugmentConfig(exposure_ms=exposure_ms, noise_sigma=noise_sigma), show_progress=False)
     return str(store)
 
 
