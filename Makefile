@@ -17,6 +17,13 @@ IN ?= $(STORE10)
 OUT ?= $(DEMO)/store_$(RATE)hz.zarr
 REGIME ?= all
 STORE ?= $(STORE10)
+# `make train`: one or more stores, the config (section `train` = the paper, `demo` = short), run dir.
+TRAIN_DATA ?= $(STORE10)
+TRAIN_CONFIG ?= configs/train.yaml
+TRAIN_SECTION ?= train
+TRAIN_OUT ?= runs/train
+ENCODER ?=
+TRAIN_ARGS ?=
 
 .PHONY: venv demo test test-fast upsample augment train bench clean-demo help
 
@@ -25,7 +32,8 @@ help:
 	@echo "make test      run the test suite (slow tests included)"
 	@echo "make upsample RATE=40 [IN=...] [OUT=...]"
 	@echo "make augment REGIME=blur [STORE=...]"
-	@echo "make train | make bench"
+	@echo "make train TRAIN_DATA='a.zarr b.zarr' ENCODER=DIR [TRAIN_SECTION=demo] [TRAIN_OUT=runs/NAME] [TRAIN_ARGS='--resume']"
+	@echo "make bench"
 
 venv: $(STAMP)
 
@@ -51,6 +59,10 @@ upsample: $(STAMP)
 
 augment: $(STAMP)
 	$(BIN)/vo-data augment $(STORE) --regime $(REGIME)
+
+train: $(STAMP)
+	$(BIN)/vo-rl train $(foreach d,$(TRAIN_DATA),--data $(d)) --config $(TRAIN_CONFIG) \
+		--section $(TRAIN_SECTION) --out $(TRAIN_OUT) $(if $(ENCODER),--encoder $(ENCODER)) $(TRAIN_ARGS)
 
 bench: $(STAMP)
 	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
