@@ -58,6 +58,9 @@ from vo_rl.env import EnvConfig
 from vo_rl.splits import SplitConfig, TrajRef
 
 CHECKPOINT_RE = re.compile(r"ckpt_(\d+)_steps\.zip$")
+#: Config keys a --resume may change (they do not change what is learned).
+RESUMABLE_CHANGES = ("total_steps", "device", "vec_env", "torch_threads", "checkpoint_every",
+                     "keep_checkpoints")
 
 
 @dataclass(frozen=True)
@@ -308,10 +311,11 @@ def _prepare_run_dir(out: Path, cfg: TrainConfig, resume: bool, argv: Sequence[s
     if resume and (out / "config.yaml").is_file():
         old = yaml.safe_load((out / "config.yaml").read_text())
         new = config_to_dict(cfg)
-        changed = sorted(k for k in new if k not in ("total_steps",) and old.get(k) != new.get(k))
+        changed = sorted(k for k in new if k not in RESUMABLE_CHANGES and old.get(k) != new.get(k))
         if changed:
             raise UserError(f"{out}: --resume with a different config ({changed} differ from "
-                            f"{out / 'config.yaml'}); expected the same config (only total_steps may grow)")
+                            f"{out / 'config.yaml'}); expected the same config (only "
+                            f"{list(RESUMABLE_CHANGES)} may change)")
         done = (out / "final.json").is_file() and json.loads((out / "final.json").read_text()).get(
             "num_timesteps", 0) >= cfg.total_steps
         return done

@@ -5,6 +5,7 @@ All three use only SB3's public ``BaseCallback`` hooks.
 
 from __future__ import annotations
 
+import time
 from collections import defaultdict
 from pathlib import Path
 
@@ -107,6 +108,7 @@ class RichProgress(BaseCallback):
         self._progress.start()
         self._task = self._progress.add_task("train", total=self.total, completed=self.num_timesteps,
                                              rate="-", reward="-")
+        self._t0, self._steps0 = time.perf_counter(), self.num_timesteps
 
     def _on_step(self) -> bool:
         rewards = self.locals.get("rewards")
@@ -115,8 +117,8 @@ class RichProgress(BaseCallback):
         return True
 
     def _on_rollout_end(self) -> None:
-        task = self._progress.tasks[0]
-        speed = task.speed
+        elapsed = time.perf_counter() - self._t0
+        speed = (self.num_timesteps - self._steps0) / elapsed if elapsed > 0 else None
         self._progress.update(self._task, completed=self.num_timesteps,
                               rate=f"{speed:.0f}" if speed else "-",
                               reward=f"{np.mean(self._rewards):.3f}" if self._rewards else "-")
