@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -173,5 +174,9 @@ def test_bandit_env_and_pretraining_end_to_end(fixture_store, tmp_path):
     assert meta["training"]["trajectories"] == ["Fixture/Data_easy/P000", "Fixture/Data_easy/P001"]
     # the saved weights are trained ones: batch-norm statistics moved away from their init
     assert not torch.allclose(enc.features[1].running_mean, torch.zeros(16))
+    mtime = (tmp_path / "enc" / "encoder.pt").stat().st_mtime_ns
+    assert pretrain_encoder([fixture_store], cfg, tmp_path / "enc", progress=False) == enc_id
+    assert (tmp_path / "enc" / "encoder.pt").stat().st_mtime_ns == mtime   # rerun: nothing redone
     with pytest.raises(UserError, match="already holds"):
-        pretrain_encoder([fixture_store], cfg, tmp_path / "enc", progress=False)
+        pretrain_encoder([fixture_store], dataclasses.replace(cfg, steps=49), tmp_path / "enc",
+                         progress=False)

@@ -227,10 +227,18 @@ def pretrain_encoder(stores: Sequence[str], cfg: PretrainConfig, out_dir: str | 
     from vo_rl.encoder import freeze, save_encoder
     from vo_rl.splits import resolve_split
 
+    from vo_data.config import config_to_dict
+    from vo_rl.encoder import read_encoder_meta
+
     out = Path(out_dir)
-    if (out / "encoder.json").is_file():
-        raise UserError(f"{out}: already holds an encoder; expected a new --out directory")
     stores = [s if "://" in s else str(Path(s).resolve()) for s in stores]
+    if (out / "encoder.json").is_file():
+        done = read_encoder_meta(out)
+        trained = done.get("training", {})
+        if trained.get("config") == config_to_dict(cfg) and trained.get("stores") == stores:
+            return done["encoder_id"]  # same request: nothing to redo (idempotent rerun)
+        raise UserError(f"{out}: already holds an encoder trained with other settings or stores; "
+                        "expected a new --out directory")
     refs = resolve_split(stores, cfg.splits, "train", cfg.loader.schedule.regimes)
     set_random_seed(cfg.seed)
     env = PatchSizeBandit(refs, cfg, seed=(cfg.seed,))
@@ -245,8 +253,6 @@ def pretrain_encoder(stores: Sequence[str], cfg: PretrainConfig, out_dir: str | 
     encoder = copy.deepcopy(model.policy.critic.features_extractor.encoder).to("cpu")
     rewards = list(callback.rewards) if callback is not None else []
     env.close()
-    from vo_data.config import config_to_dict
-
     enc_id = save_encoder(freeze(encoder), out, training={
         "task": "surrogate contextual bandit (patch size | frame, FAST threshold), SAC gamma 0",
         "stores": stores, "trajectories": [r.key for r in refs], "config": config_to_dict(cfg),
