@@ -16,7 +16,6 @@ from vo_rl.env import (INDEX_FIRST_STEP, INDEX_NEW_SEQUENCE, OBS_DIM, SLICE_COUN
                        SLICE_PARAMS, EnvConfig, FrontendEnv, fourier_features)
 from vo_rl.frontend.config import FrontendConfig
 from vo_rl.frontend.tracker import KLTFrontend
-from vo_rl.loader import LoaderConfig
 from vo_rl.reward import step_reward
 from vo_rl.splits import SplitConfig, resolve_split
 
@@ -31,7 +30,7 @@ def encoder_dir(tmp_path_factory):
     return str(d)
 
 
-def _env(store, encoder_dir, cfg=EnvConfig(), seed=0, cached=False):
+def _env(store, encoder_dir, cfg=EnvConfig(), seed=0):
     from vo_rl.encoder import read_encoder_meta
 
     enc_id = read_encoder_meta(encoder_dir)["encoder_id"]
@@ -109,7 +108,7 @@ def test_rewards_equal_the_bare_frontend_pipeline(fixture_store, encoder_dir):
         params = P.params_from_action(a)
         res = fe.update(np.asarray(g[f"images/{regime}"][frame]), params)
         if frame == 0:
-            h, w = res_shape = np.asarray(g["images/nominal"][0]).shape
+            h, w = np.asarray(g["images/nominal"][0]).shape
             flow, mask = np.zeros((h, w, 2), np.float32), np.full((h, w), 100, np.uint8)
         else:
             flow, mask = np.asarray(g["flow_px"][frame - 1]), np.asarray(g["flow_mask"][frame - 1])

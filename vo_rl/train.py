@@ -35,15 +35,12 @@ so no collected transition is counted without having been learned from.
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import datetime as _dt
 import json
-import os
 import re
 import shutil
 import subprocess
-import sys
 import time
 from dataclasses import dataclass, field
 from functools import partial
