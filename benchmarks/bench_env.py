@@ -131,6 +131,9 @@ def bench_train(store: str, enc_dir: str, enc_id: str, n_envs: int, total: int) 
     vec = make_vec_env(refs, cfg, enc_dir, enc_id)
     try:
         model = PPO(PrivilegedCriticPolicy, vec, device="cpu", verbose=0, **ppo_kwargs(cfg))
+        from stable_baselines3.common.logger import Logger
+
+        model.set_logger(Logger(None, []))  # no SB3 temp log folder
         threads = TorchThreads(cfg.torch_threads)
         model.learn(128 * n_envs, callback=threads)
         t0 = time.perf_counter()

@@ -248,6 +248,9 @@ def pretrain_encoder(stores: Sequence[str], cfg: PretrainConfig, out_dir: str | 
                 train_freq=1, seed=cfg.seed, device=cfg.device, verbose=0,
                 policy_kwargs=dict(features_extractor_class=_extractor_class(),
                                    share_features_extractor=False, net_arch=list(cfg.net_arch)))
+    from stable_baselines3.common.logger import Logger
+
+    model.set_logger(Logger(None, []))  # no SB3 temp log folder
     callback = _progress_callback(cfg.steps) if progress else None
     model.learn(cfg.steps, callback=callback)
     encoder = copy.deepcopy(model.policy.critic.features_extractor.encoder).to("cpu")
