@@ -80,4 +80,5 @@ pretrain:
   ransac_px: 2.0
   epe_cap_px: 20.0
   device: auto
+  torch_threads: 1             # intra-op CPU threads (0: torch default); 1 avoids OpenMP spin contention
   # splits: default to train.splits (the encoder never sees the test split)

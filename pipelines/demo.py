@@ -1,7 +1,8 @@
 """`make demo`: the whole vo-adapt pipeline on fixture scenes, through the real command lines.
 
 Each step is one `vo-data` / `vo-rl` invocation, exactly what a user would type; every stage is
-resumable, so a rerun skips finished work. Outputs: data/demo/, runs/demo/, results/demo/.
+resumable, so a rerun skips finished work. Outputs: data/demo/, runs/demo/, results/demo/ (table.md, table.csv, per-frame
+records, plots).
 """
 
 from __future__ import annotations
@@ -25,6 +26,11 @@ FRAMES = 60
 SEED = 0
 RATES = (10, 20, 40)
 TEST_TRAJ = "DemoTest/Data_easy/P000"
+CONFIG = "configs/demo.yaml"
+ENCODER = "runs/demo/encoder"
+RUN = "runs/demo/rl"
+PSO = "results/demo/pso.yaml"
+RESULTS = "results/demo"
 
 
 def store(rate_hz: int) -> Path:
@@ -34,6 +40,8 @@ def store(rate_hz: int) -> Path:
 def steps() -> list[tuple[str, list[str]]]:
     """The demo as (title, argv) pairs, in order."""
     s10 = str(store(10))
+    stores = [str(store(r)) for r in RATES]
+    data = [a for st in stores for a in ("--data", st)]
     return [
         ("Fixture scenes in the TartanAirV2 layout (training environment)",
          ["vo-data", "synth", str(RAW), "--env", "DemoTrain", "--trajectories", "2",
@@ -54,6 +62,19 @@ def steps() -> list[tuple[str, list[str]]]:
            ["vo-rl", "track", str(store(20)), "--trajectory", TEST_TRAJ, "--regime", regime,
             "--fast-threshold", "20", "--patch-size", "15", "--ransac-px", "2.0"])
           for regime in ("nominal", "blur", "blur_noise")],
+        ("Pretrain the image encoder (SAC on the surrogate contextual bandit), then freeze it",
+         ["vo-rl", "pretrain-encoder", *stores, "--out", ENCODER, "--config", CONFIG]),
+        *[(f"Cache frozen-encoder embeddings of every frame and regime at {r} Hz",
+           ["vo-rl", "embed", str(store(r)), "--encoder", ENCODER]) for r in RATES],
+        ("Train the adaptive policy with PPO (privileged critic), short demo run",
+         ["vo-rl", "train", *data, "--config", CONFIG, "--out", RUN, "--encoder", ENCODER]),
+        ("PSO baseline: one static parameter set optimised on the training split",
+         ["vo-rl", "pso", *data, "--split", "train", "--config", CONFIG, "--out", PSO,
+          "--budget", "24", "--particles", "6", "--workers", "2"]),
+        ("Evaluate RL vs PSO vs OpenVINS defaults on the unseen test split",
+         ["vo-rl", "evaluate", *data, "--split", "test", "--policy", RUN, "--policy", PSO,
+          "--policy", "static:openvins", "--rates", *map(str, RATES), "--s", "1", "3",
+          "--config", CONFIG, "--out", RESULTS, "--workers", "2"]),
     ]
 
 

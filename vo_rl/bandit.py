@@ -55,6 +55,9 @@ class PretrainConfig:
         ransac_px: fixed RANSAC threshold of the bandit's frontend (snapped to the grid).
         epe_cap_px: per-track drift cap in the reward.
         device: torch device ("auto", "cpu", "cuda").
+        torch_threads: intra-op CPU threads (0: torch's default). One by default: with two
+            threads on a 2-core machine that is doing anything else, OpenMP spin-waiting made the
+            small convolutions and batch norms of this CNN 10-20x slower (measured).
         splits: which trajectories to use (the train split).
         loader: regime schedule of the stream.
         frontend: fixed frontend settings.
@@ -71,6 +74,7 @@ class PretrainConfig:
     ransac_px: float = 2.0
     epe_cap_px: float = 20.0
     device: str = "auto"
+    torch_threads: int = 1
     splits: SplitConfig = field(default_factory=SplitConfig)
     loader: LoaderConfig = field(default_factory=LoaderConfig)
     frontend: FrontendConfig = field(default_factory=FrontendConfig)
@@ -85,6 +89,7 @@ class PretrainConfig:
         check_range("gradient_steps", self.gradient_steps, 1, 1000)
         check_range("ransac_px", self.ransac_px, 0.0, 3.0)
         check_range("epe_cap_px", self.epe_cap_px, 0.0, 1e4, lo_open=True)
+        check_range("torch_threads", self.torch_threads, 0, 4096)
 
 
 def load_pretrain_config(path: str | Path, overrides: dict[str, Any] | None = None) -> PretrainConfig:
@@ -240,6 +245,8 @@ def pretrain_encoder(stores: Sequence[str], cfg: PretrainConfig, out_dir: str | 
         raise UserError(f"{out}: already holds an encoder trained with other settings or stores; "
                         "expected a new --out directory")
     refs = resolve_split(stores, cfg.splits, "train", cfg.loader.schedule.regimes)
+    if cfg.torch_threads > 0:
+        torch.set_num_threads(cfg.torch_threads)
     set_random_seed(cfg.seed)
     env = PatchSizeBandit(refs, cfg, seed=(cfg.seed,))
     model = SAC("MultiInputPolicy", env, gamma=0.0, buffer_size=cfg.buffer_size,
