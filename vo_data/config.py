@@ -129,8 +129,8 @@ def load_config(cls: type[C], mapping: Mapping[str, Any] | None = None, source: 
     return _build(cls, dict(mapping or {}), source)
 
 
-def load_yaml_config(cls: type[C], path: str | Path, section: str | None = None) -> C:
-    """Load ``cls`` from a YAML file (optionally one top-level ``section`` of it)."""
+def read_yaml_mapping(path: str | Path) -> dict[str, Any]:
+    """The top-level mapping of a YAML config file; UserError naming the file otherwise."""
     path = Path(path)
     if not path.is_file():
         raise UserError(f"{path}: config file not found")
@@ -140,6 +140,12 @@ def load_yaml_config(cls: type[C], path: str | Path, section: str | None = None)
         raise UserError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
     if not isinstance(data, Mapping):
         raise UserError(f"{path}: expected a mapping at the top level")
+    return dict(data)
+
+
+def load_yaml_config(cls: type[C], path: str | Path, section: str | None = None) -> C:
+    """Load ``cls`` from a YAML file (optionally one top-level ``section`` of it)."""
+    data = read_yaml_mapping(path)
     if section is not None:
         data = data.get(section, {}) or {}
     return load_config(cls, data, f"{path}" + (f":{section}" if section else ""))

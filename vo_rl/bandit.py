@@ -95,19 +95,9 @@ class PretrainConfig:
 def load_pretrain_config(path: str | Path, overrides: dict[str, Any] | None = None) -> PretrainConfig:
     """The ``pretrain:`` section of a training YAML; ``splits`` default to the ``train:`` section's
     (so the encoder never sees test trajectories); ``overrides`` (None values skipped) go on top."""
-    import yaml
+    from vo_data.config import load_config, read_yaml_mapping
 
-    from vo_data.config import load_config
-
-    path = Path(path)
-    if not path.is_file():
-        raise UserError(f"{path}: config file not found")
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise UserError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
-    if not isinstance(data, dict):
-        raise UserError(f"{path}: expected a mapping at the top level")
+    data = read_yaml_mapping(path)
     section = dict(data.get("pretrain") or {})
     if "splits" not in section and isinstance(data.get("train"), dict) and "splits" in data["train"]:
         section["splits"] = data["train"]["splits"]

@@ -49,7 +49,7 @@ from typing import Any, Mapping, Sequence
 
 import yaml
 
-from vo_data.config import check_choice, check_range, config_to_dict, load_config
+from vo_data.config import check_choice, check_range, config_to_dict, load_config, read_yaml_mapping
 from vo_data.errors import UserError
 from vo_rl.env import EnvConfig
 from vo_rl.splits import SplitConfig, TrajRef
@@ -175,14 +175,8 @@ def load_train_config(path: str | Path, section: str = "train",
     ``section`` "train" is the base; any other section (e.g. "demo") is a partial mapping merged
     over it. ``overrides`` (CLI options, None values skipped) go on top.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise UserError(f"{path}: config file not found")
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise UserError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
-    if not isinstance(data, Mapping) or not isinstance(data.get("train", {}), Mapping):
+    data = read_yaml_mapping(path)
+    if not isinstance(data.get("train", {}), Mapping):
         raise UserError(f"{path}: expected a mapping with a 'train' section")
     merged = dict(data.get("train") or {})
     if section != "train":
