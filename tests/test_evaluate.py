@@ -107,6 +107,31 @@ def test_play_builds_the_envs_observations_and_rewards(setup):
     assert len(set(env_regimes)) > 1  # the schedule really switched
 
 
+def test_step_params_applies_off_grid_presets_and_records_every_update(setup):
+    from vo_rl.env import EnvConfig, FrontendEnv
+    from vo_rl.frontend.config import FrontendParams
+    from vo_rl.params import params_from_action, action_from_params
+    from vo_rl.reward import budget_terms
+    from vo_rl.splits import SplitConfig, resolve_split
+
+    refs = resolve_split([setup["s10"]], SplitConfig(test=("*",)), "test")
+    cfg = EnvConfig(updates_per_step=3)
+    params = FrontendParams(20, 15, 2.0)
+    assert params_from_action(action_from_params(params)).ransac_px != 2.0  # off the grid
+    env = FrontendEnv(refs, cfg, seed=0, encoder_dir=setup["encoder"])
+    env.reset(seed=0)
+    env.step_params(params)
+    _, r, _, _, info = env.step_params(params, records=True)
+    env.close()
+    recs = info["records"]
+    assert [x["frame"] for x in recs] == [3, 4, 5] and info["n_updates"] == 3
+    assert all(x["ransac_px"] == 2.0 and x["step"] == 1 for x in recs)
+    # the step's reward: tracking and coverage terms averaged over the K updates, runtime summed
+    _, r_comp, _ = budget_terms(sum(x["runtime_model_ms"] for x in recs), cfg.reward, cfg.runtime_model)
+    expect = np.mean([x["r_track"] for x in recs]) + np.mean([x["r_cov"] for x in recs]) + r_comp
+    assert r == pytest.approx(expect, abs=1e-12)
+
+
 def test_same_seed_same_schedule_other_seed_other_schedule(setup):
     from vo_rl.evaluate import StaticController, play
     from vo_rl.frontend.config import FrontendParams

@@ -38,7 +38,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import gymnasium as gym
 import numpy as np
@@ -151,13 +151,16 @@ class FrontendEnv(gym.Env):
         encoder_dir: saved encoder directory (``vo-rl pretrain-encoder --out``); loaded only when
             a frame has no cached embedding.
         encoder_id: id of that encoder (selects the cache ``embed/<encoder_id>/<regime>``).
+        embed: live embedding, (H, W) uint8 grey frame -> (128,) float, of a frame without a
+            cached one; default: the encoder in ``encoder_dir``.
     """
 
     metadata = {"render_modes": []}
 
     def __init__(self, refs: Sequence[TrajRef], cfg: EnvConfig = EnvConfig(),
                  seed: int | Sequence[int] = 0, encoder_dir: str | None = None,
-                 encoder_id: str | None = None) -> None:
+                 encoder_id: str | None = None,
+                 embed: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
         super().__init__()
         self.cfg = cfg
         self.action_space = spaces.Box(-1.0, 1.0, (N_PARAMS,), np.float32)
@@ -166,6 +169,7 @@ class FrontendEnv(gym.Env):
         self._encoder_dir = encoder_dir
         self._encoder_id = encoder_id
         self._encoder = None
+        self._embed = embed
         self._frontend = None
         self._frontend_key: tuple | None = None
         self._frame: LoaderFrame | None = None   # observed, not yet processed
@@ -179,6 +183,9 @@ class FrontendEnv(gym.Env):
     def _embedding(self, frame: LoaderFrame) -> np.ndarray:
         if frame.embedding is not None:
             return np.asarray(frame.embedding, dtype=np.float32)
+        if self._embed is not None:
+            self.live_embeddings += 1
+            return np.asarray(self._embed(frame.gray), dtype=np.float32)
         if self._encoder is None:
             if self._encoder_dir is None:
                 from vo_data.errors import UserError
@@ -231,11 +238,28 @@ class FrontendEnv(gym.Env):
         return self._obs(self._frame), self._info(self._frame)
 
     def step(self, action: np.ndarray):
+        params = action_params.params_from_action(np.asarray(action, dtype=np.float64))
+        return self.step_params(params)
+
+    def step_params(self, params: Any, *, records: bool = False):
+        """One decision step at explicit frontend parameters; :meth:`step` maps its action to them.
+
+        Evaluation steps through here so presets off the action grid (OpenVINS's 2.0 px RANSAC
+        threshold) are applied exactly.
+
+        Args:
+            params: the ``FrontendParams`` for the K updates of this step.
+            records: also put one :func:`vo_rl.track.frame_record` per update into
+                ``info["records"]``, each tagged with ``trajectory, store, regime, rate_hz, s,
+                step`` (this step's index since the reset) and ``split_index``.
+
+        Returns:
+            (obs, reward, terminated, truncated, info) as :meth:`step`.
+        """
         from vo_rl.reward import step_reward
 
         if self._frame is None:
             raise RuntimeError("step() before reset()")
-        params = action_params.params_from_action(np.asarray(action, dtype=np.float64))
         frames = [self._frame]
         while len(frames) < self.cfg.updates_per_step and self._stream.frames_left > 0:
             frames.append(self._stream.next())
@@ -249,6 +273,7 @@ class FrontendEnv(gym.Env):
                 flows.append(f.flow_px)
                 masks.append(f.flow_mask)
         r = step_reward(results, flows, masks, params.patch_size, self.cfg.reward, self.cfg.runtime_model)
+        step_records = self._records(frames, results, params) if records else None
         last = frames[-1]
         self._counts[1] = self._counts[0]
         self._counts[0] = _tracked_count(results[-1]) / float(self.cfg.frontend.num_pts)
@@ -268,7 +293,24 @@ class FrontendEnv(gym.Env):
         info.update(fast_threshold=params.fast_threshold, patch_size=params.patch_size,
                     ransac_px=params.ransac_px, n_tracked=_tracked_count(results[-1]),
                     n_updates=len(results))
+        if step_records is not None:
+            info["records"] = step_records
         return self._obs(obs_frame), float(r.reward), False, bool(truncated), info
+
+    def _records(self, frames: Sequence[LoaderFrame], results: Sequence[Any],
+                 params: Any) -> list[dict[str, Any]]:
+        """One tagged :func:`vo_rl.track.frame_record` per update of the current step."""
+        from vo_rl.track import frame_record
+
+        out = []
+        for f, upd in zip(frames, results):
+            rec = frame_record(f.frame, upd, params, f.flow_px, f.flow_mask, f.gray.shape,
+                               self.cfg.reward, self.cfg.runtime_model)
+            rec.update(trajectory=f.ref.key, store=f.ref.store, regime=f.regime.value,
+                       rate_hz=f.ref.rate_hz, s=self.cfg.reward.s, step=self._steps,
+                       split_index=f.split_index)
+            out.append(rec)
+        return out
 
     @staticmethod
     def _info(frame: LoaderFrame) -> dict[str, Any]:

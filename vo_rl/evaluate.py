@@ -11,12 +11,12 @@ Methods (``--policy``, repeatable; ``LABEL=SPEC`` names the table row):
 
 Play (:func:`play`): the split's trajectories of one rate are played once each, in split order,
 from a :class:`vo_rl.loader.RegimeStream` seeded with ``--seed`` and not shuffled, so every
-method sees the same frames and regimes. The loop is the env's (:class:`vo_rl.env.FrontendEnv`):
-the observation of frame t, one action for K updates, the frontend reset at each trajectory
-start; it is written out here rather than stepping the env because static presets apply values
-that are not on the action grid (OpenVINS's 2.0 px RANSAC threshold) and the table needs every
-update's record, which the env's step does not return. ``tests/test_evaluate.py`` checks that
-the observations built here equal the env's. Records come from :func:`vo_rl.track.frame_record`
+method sees the same frames and regimes. It steps :class:`vo_rl.env.FrontendEnv` itself (the
+observation of frame t, one action for K updates, the frontend reset at each trajectory start)
+through :meth:`~vo_rl.env.FrontendEnv.step_params`, which takes the controller's
+``FrontendParams`` as they are (static presets apply values off the action grid, such as
+OpenVINS's 2.0 px RANSAC threshold) and returns every update's record; ``max_episode_steps`` is
+ignored, each trajectory is played to its end. Records come from :func:`vo_rl.track.frame_record`
 (per update; with K > 1 the reward of a record is that update's own).
 
 Constraint s: the RL paper trains one policy per s. A run's training s is read from its
@@ -199,7 +199,7 @@ class PolicyController:
 
 
 # --------------------------------------------------------------------------------------------
-# Play: the env's loop over a split, once, recording every update
+# Play: the env over a split, once, recording every update
 # --------------------------------------------------------------------------------------------
 
 def play(refs: Sequence[Any], env_cfg: Any, seed: int, controller: Any, *,
@@ -216,79 +216,42 @@ def play(refs: Sequence[Any], env_cfg: Any, seed: int, controller: Any, *,
             False) at each decision step, returns ``FrontendParams``.
         encoder_id: read cached embeddings ``embed/<id>/<regime>`` where the store has them.
         embed: live embedding of a grey frame where there is no cache.
-        on_obs: receives every observation (tests compare them with the env's).
+        on_obs: receives every observation (tests compare them with a bare env's).
         progress: called with the number of updates done after each step.
 
     Returns:
         One record per frontend update (:func:`vo_rl.track.frame_record`) plus ``trajectory``,
         ``store``, ``regime``, ``rate_hz``, ``s``, ``step``, ``split_index``.
     """
-    from vo_rl import env as venv
-    from vo_rl import params as P
-    from vo_rl.frontend import KLTFrontend
-    from vo_rl.loader import RegimeStream
-    from vo_rl.track import frame_record
+    from vo_rl.encoder import EMBED_DIM
+    from vo_rl.env import FrontendEnv
 
     needs_obs = bool(getattr(controller, "needs_obs", True)) or on_obs is not None
-    loader_cfg = dataclasses.replace(env_cfg.loader, shuffle=False)
-    stream = RegimeStream(list(refs), loader_cfg, seed, with_flow=True,
-                          encoder_id=encoder_id if needs_obs else None)
-    k_updates = env_cfg.updates_per_step
+    cfg = dataclasses.replace(env_cfg, max_episode_steps=0,
+                              loader=dataclasses.replace(env_cfg.loader, shuffle=False))
+    if embed is None:  # no live encoder: frames without a cached embedding show zeros
+        embed = lambda gray: np.zeros(EMBED_DIM, np.float32)  # noqa: E731
+    env = FrontendEnv(list(refs), cfg, seed, encoder_id=encoder_id if needs_obs else None,
+                      embed=embed)
     records: list[dict[str, Any]] = []
     step = 0
     try:
-        for n_traj in range(len(refs)):
-            frame = stream.next()
-            ref = frame.ref
-            frontend = KLTFrontend(env_cfg.frontend, np.asarray(ref.K, dtype=np.float64))
-            frontend.reset()
-            counts = np.zeros(venv.N_COUNTS, np.float32)
-            last_action = np.zeros(venv.N_PARAMS, np.float32)
-            first = True
-            while True:
-                obs = None
-                if needs_obs:
-                    o = np.empty(venv.OBS_DIM, np.float32)
-                    if frame.embedding is not None:
-                        o[venv.SLICE_EMBED] = frame.embedding
-                    elif embed is not None:
-                        o[venv.SLICE_EMBED] = embed(frame.gray)
-                    else:
-                        o[venv.SLICE_EMBED] = 0.0
-                    o[venv.SLICE_COUNTS] = counts
-                    o[venv.SLICE_PARAMS] = last_action
-                    o[venv.INDEX_NEW_SEQUENCE] = float(frame.new_sequence)
-                    o[venv.INDEX_FIRST_STEP] = float(first)
-                    obs = {"obs": o, "priv": venv.fourier_features(frame.split_index,
-                                                                   env_cfg.fourier_bands)}
-                    if on_obs is not None:
-                        on_obs(obs)
-                params = controller(obs)
-                frames = [frame]
-                while len(frames) < k_updates and stream.frames_left > 0:
-                    frames.append(stream.next())
-                n_tracked = 0
-                for f in frames:
-                    upd = frontend.update(f.gray, params)
-                    rec = frame_record(f.frame, upd, params, f.flow_px, f.flow_mask, f.gray.shape,
-                                       env_cfg.reward, env_cfg.runtime_model)
-                    rec.update(trajectory=ref.key, store=ref.store, regime=f.regime.value,
-                               rate_hz=ref.rate_hz, s=env_cfg.reward.s, step=step,
-                               split_index=f.split_index)
+        for _ in range(len(refs)):
+            obs, _ = env.reset()          # the next trajectory, a fresh frontend
+            truncated = False
+            while not truncated:
+                if on_obs is not None:
+                    on_obs(obs)
+                params = controller(obs if needs_obs else None)
+                obs, _, _, truncated, info = env.step_params(params, records=True)
+                for rec in info["records"]:
+                    rec["step"] = step    # numbered across the whole split
                     records.append(rec)
-                    n_tracked = int(upd.n_tracked)
-                counts[1] = counts[0]
-                counts[0] = n_tracked / float(env_cfg.frontend.num_pts)
-                last_action[:] = P.action_from_params(params)
-                first = False
                 step += 1
                 if progress is not None:
-                    progress(len(frames))
-                if stream.frames_left == 0:
-                    break
-                frame = stream.next()
+                    progress(info["n_updates"])
     finally:
-        stream.close()
+        env.close()
     return records
 
 
