@@ -300,6 +300,9 @@ def optimise_static(stores: Sequence[str], config: str, section: str, split: str
                     pso: PSOConfig, out: str | Path, *, progress: bool = True) -> dict[str, Any]:
     """``vo-rl pso``: PSO of one static parameter set on ``split``; writes the result YAML.
 
+    A rerun whose ``out`` already answers the same request (data, split, s, budget, swarm, seed,
+    env settings) returns that result without optimising again.
+
     Args:
         stores: stores holding the split.
         config, section: train.yaml and section (splits, env: reward, runtime model, schedule).
@@ -331,6 +334,13 @@ def optimise_static(stores: Sequence[str], config: str, section: str, split: str
         env_cfg = dataclasses.replace(env_cfg, reward=dataclasses.replace(env_cfg.reward, s=float(s)))
     stores = [x if "://" in x else str(Path(x).resolve()) for x in stores]
     refs = resolve_split(stores, tc.splits, split, env_cfg.loader.schedule.regimes)
+    request = {"s": float(env_cfg.reward.s), "budget": pso.budget, "particles": pso.particles,
+               "seed": pso.seed, "data": list(stores), "split": split,
+               "trajectories": [r.name for r in refs], "env": config_to_dict(env_cfg)}
+    if out.is_file():  # an identical request was answered already: idempotent rerun, no work
+        done = yaml.safe_load(out.read_text()) or {}
+        if isinstance(done, dict) and all(done.get(k) == v for k, v in request.items()):
+            return done
     objective = TrainingReward(tuple(refs), env_cfg, pso.seed)
     cb = None
     bar = None
@@ -356,12 +366,8 @@ def optimise_static(stores: Sequence[str], config: str, section: str, split: str
         "action": [float(v) for v in res.best_action],
         "reward": res.best_reward,
         "initial_swarm": {"best_reward": res.initial_best_reward, "mean_reward": res.initial_mean_reward},
-        "s": float(env_cfg.reward.s),
-        "budget": pso.budget, "particles": pso.particles, "seed": pso.seed, "workers": pso.workers,
-        "evaluations_unique": res.n_unique,
-        "data": list(stores), "split": split, "n_frames": int(sum(r.n_frames for r in refs)),
-        "trajectories": [r.name for r in refs],
-        "config": f"{config}:{section}", "env": config_to_dict(env_cfg),
+        **request, "workers": pso.workers, "evaluations_unique": res.n_unique,
+        "n_frames": int(sum(r.n_frames for r in refs)), "config": f"{config}:{section}",
         "optimizer": f"nevergrad {ng.__version__} ConfiguredPSO(omega={pso.omega:.4f}, "
                      f"phip={pso.phip:.4f}, phig={pso.phig:.4f})",
         "producer": f"vo-adapt {__version__}",
