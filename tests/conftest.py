@@ -35,6 +35,19 @@ def fixture_store(tmp_path_factory) -> str:
     return make_fixture_store(tmp_path_factory.mktemp("fixture_store"))
 
 
+@pytest.fixture(scope="module")
+def encoder_dir(tmp_path_factory) -> str:
+    """A frozen, randomly initialised (seeded) encoder saved as `vo-rl pretrain-encoder` would."""
+    import torch
+
+    from vo_rl.encoder import ImageEncoder, freeze, save_encoder
+
+    torch.manual_seed(0)
+    d = tmp_path_factory.mktemp("enc") / "enc"
+    save_encoder(freeze(ImageEncoder()), d)
+    return str(d)
+
+
 def run_vo_data(monkeypatch, capture, *args) -> tuple[int, str, str]:
     """Run ``vo-data ARGS`` in this process; return (exit code, stdout, stderr).
 

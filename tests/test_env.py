@@ -11,23 +11,13 @@ import pytest
 
 from vo_data import store as vstore
 from vo_rl import params as P
-from vo_rl.encoder import ImageEncoder, embed_gray, freeze, load_encoder, save_encoder
+from vo_rl.encoder import embed_gray, load_encoder
 from vo_rl.env import (INDEX_FIRST_STEP, INDEX_NEW_SEQUENCE, OBS_DIM, SLICE_COUNTS, SLICE_EMBED,
                        SLICE_PARAMS, EnvConfig, FrontendEnv, fourier_features)
 from vo_rl.frontend.config import FrontendConfig
 from vo_rl.frontend.tracker import KLTFrontend
 from vo_rl.reward import step_reward
 from vo_rl.splits import SplitConfig, resolve_split
-
-
-@pytest.fixture(scope="module")
-def encoder_dir(tmp_path_factory):
-    import torch
-
-    torch.manual_seed(0)
-    d = tmp_path_factory.mktemp("enc") / "enc"
-    save_encoder(freeze(ImageEncoder()), d)
-    return str(d)
 
 
 def _env(store, encoder_dir, cfg=EnvConfig(), seed=0):

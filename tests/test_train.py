@@ -50,18 +50,6 @@ def test_config_errors(tmp_path):
         load_train_config(bad)
 
 
-@pytest.fixture(scope="module")
-def encoder_dir(tmp_path_factory):
-    import torch
-
-    from vo_rl.encoder import ImageEncoder, freeze, save_encoder
-
-    torch.manual_seed(0)
-    d = tmp_path_factory.mktemp("enc") / "enc"
-    save_encoder(freeze(ImageEncoder()), d)
-    return str(d)
-
-
 def _tiny_config(tmp_path: Path, **train) -> Path:
     """A YAML whose `train` section is the repo's with tiny-run overrides."""
     data = yaml.safe_load(CONFIG.read_text())
