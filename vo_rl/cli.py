@@ -141,9 +141,14 @@ def embed(
     regime: list[str] = typer.Option(None, "--regime",
                                      help="Regime stream(s) to embed (default: nominal, blur, blur_noise)."),
     force: bool = typer.Option(False, "--force", help="Recompute complete caches too."),
+    torch_threads: int = typer.Option(1, "--torch-threads", min=0, help="Intra-op CPU threads "
+                                      "(0: torch default). 1 matches the env's live inference and "
+                                      "avoids OpenMP spin contention on busy cores."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Cache the frozen encoder's embedding of every frame and regime at embed/<encoder id>/<regime>."""
+    import torch
+
     from vo_data.config import check_choice
     from vo_data.regimes import Regime
     from vo_rl.embed import embed_store
@@ -151,6 +156,8 @@ def embed(
     for r in regime or []:
         check_choice("--regime", r, [m.value for m in Regime])
     regimes = tuple(Regime(r) for r in regime) if regime else tuple(Regime)
+    if torch_threads > 0:
+        torch.set_num_threads(torch_threads)
     report = embed_store(store, encoder, regimes, force=force, show_progress=not quiet)
     print(f"{store}: encoder {report.encoder_id}: {len(report.written)} streams embedded "
           f"({report.frames} frames), {len(report.skipped)} already cached, "
