@@ -6,8 +6,14 @@ Prints
 - convert frames/s with one worker (in process) and two workers (a local dask cluster started
   beforehand; cluster start-up is timed separately), the ratio to the floor (goal <= 1.5x on one
   worker) and the two-worker speed-up (goal >= 1.8x),
+- the readers alone (vo_data.tartanair's checked decoders, into block buffers as convert uses
+  them, no Zarr) against the floor, with and without the PNG CRC pre-check, in CPU time,
 - bytes per frame per array in the store (and per modality in the raw PNGs),
 - peak memory (tracemalloc peak of the in-process run, max RSS of this process and of each worker).
+
+``--baseline DIR`` also times the one-worker convert of another checkout (e.g. ``git worktree add
+/tmp/base <commit>``) in the same rounds, so a change can be judged against the code before it
+on a machine whose speed drifts between runs.
 
 ``--codecs`` also measures candidate compressors per array on chunks of the converted store
 (ratio, encode and decode MB/s): the figures behind vo_data.store.CODECS.
@@ -23,6 +29,7 @@ import argparse
 import multiprocessing as mp
 import resource
 import shutil
+import sys
 import tempfile
 import time
 import tracemalloc
@@ -60,6 +67,66 @@ def decode_floor(paths: list[str], procs: int) -> tuple[float, float]:
         t = time.perf_counter()
         pool.map(_decode_files, parts)
         return time.perf_counter() - t, float("nan")
+
+
+def read_like_convert(raw: Path, crc: bool = True) -> int:
+    """Decode every frame of ``raw`` with the tartanair readers into one block's buffers, as
+    convert does (all checks, no Zarr); ``crc=False`` skips the PNG CRC pre-check."""
+    from vo_data import tartanair as ta
+
+    real = ta._check_png_crc
+    if not crc:
+        ta._check_png_crc = lambda data, path: None
+    try:
+        n = 0
+        for tr in ta.discover_trajectories(raw):
+            rgb_p, depth_p, flow_p = tr.rgb_paths(), tr.depth_paths(), tr.flow_paths()
+            hw = ta.png_size(rgb_p[0])
+            rgb, depth = np.empty(hw + (3,), np.uint8), np.empty(hw, np.float32)
+            flow, mask = np.empty(hw + (2,), np.float32), np.empty(hw, np.uint8)
+            for i in range(len(rgb_p)):
+                ta.read_rgb(rgb_p[i], hw, out=rgb)
+                ta.read_depth(depth_p[i], hw, out=depth, finite=True)
+                if i < len(flow_p):
+                    ta.read_flow(flow_p[i], hw, out=(flow, mask))
+                n += 1
+        return n
+    finally:
+        ta._check_png_crc = real
+
+
+class Baseline:
+    """``convert`` of the vo_data package in another checkout, importable beside this one.
+
+    Its modules live under their usual names only while it runs (lazy imports inside it then
+    resolve to its own code); this checkout's modules are put back afterwards.
+    """
+
+    def __init__(self, src: Path) -> None:
+        import importlib
+
+        ours = self._take()
+        sys.path.insert(0, str(src))
+        try:
+            mod = importlib.import_module("vo_data.stages.convert")
+            self.convert, self.config = mod.convert, mod.ConvertConfig()
+        finally:
+            sys.path.remove(str(src))
+            self.modules = self._take()
+            sys.modules.update(ours)
+
+    @staticmethod
+    def _take() -> dict:
+        return {m: sys.modules.pop(m) for m in list(sys.modules) if m == "vo_data" or m.startswith("vo_data.")}
+
+    def __call__(self, raw: Path, url: Path) -> None:
+        ours = self._take()
+        sys.modules.update(self.modules)
+        try:
+            self.convert(raw, url, self.config, show_progress=False)
+        finally:
+            self.modules = self._take()
+            sys.modules.update(ours)
 
 
 def ensure_raw(root: Path, trajectories: int, frames: int, size: int) -> Path:
@@ -144,6 +211,8 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3, help="runs per measurement (the fastest counts)")
     ap.add_argument("--codecs", action="store_true", help="also measure candidate compressors per array")
     ap.add_argument("--keep", action="store_true", help="keep the converted stores")
+    ap.add_argument("--baseline", type=Path, default=None,
+                    help="another checkout whose one-worker convert is timed in the same rounds")
     args = ap.parse_args()
 
     from distributed import Client, LocalCluster
@@ -170,14 +239,30 @@ def main() -> None:
     t_start = time.perf_counter() - t
 
     _decode_files(all_files)  # warm the page cache: every run below reads from memory
-    t_dec1 = t_dec2 = t_one = t_two = c_dec1 = c_one = c_two = np.inf
+    t_dec1 = t_dec2 = t_one = t_two = c_dec1 = c_one = c_two = c_read = c_read_nocrc = np.inf
+    t_base = c_base = np.inf
+    baseline = Baseline(args.baseline) if args.baseline else None
+    if baseline is not None:
+        baseline(raw, out / "base.zarr")  # its imports and caches outside the timing
     for r in range(args.repeat):
         w, c = decode_floor(all_files, 1)
         t_dec1, c_dec1 = min(t_dec1, w), min(c_dec1, c)
+        for crc in (True, False):
+            c = _cpu_s()
+            read_like_convert(raw, crc)
+            if crc:
+                c_read = min(c_read, _cpu_s() - c)
+            else:
+                c_read_nocrc = min(c_read_nocrc, _cpu_s() - c)
         shutil.rmtree(out / "one.zarr", ignore_errors=True)
         t, c = time.perf_counter(), _cpu_s()
         convert(raw, out / "one.zarr", cfg, show_progress=False)
         t_one, c_one = min(t_one, time.perf_counter() - t), min(c_one, _cpu_s() - c)
+        if baseline is not None:
+            shutil.rmtree(out / "base.zarr", ignore_errors=True)
+            t, c = time.perf_counter(), _cpu_s()
+            baseline(raw, out / "base.zarr")
+            t_base, c_base = min(t_base, time.perf_counter() - t), min(c_base, _cpu_s() - c)
         t_dec2 = min(t_dec2, decode_floor(all_files, 2)[0])
         shutil.rmtree(out / "two.zarr", ignore_errors=True)
         before = client.run(_cpu_s)
@@ -207,12 +292,17 @@ def main() -> None:
           f"{t_dec1 / t_dec2:.2f}x)")
     print(f"  convert, 1 worker (in process)  {fps(t_one):8.1f}   ratio to decode {t_one / t_dec1:.2f}x "
           f"wall, {c_one / c_dec1:.2f}x CPU (goal <= 1.5x)")
+    if baseline is not None:
+        print(f"  baseline {args.baseline}, 1 worker {fps(t_base):8.1f}   ratio to decode "
+              f"{t_base / t_dec1:.2f}x wall, {c_base / c_dec1:.2f}x CPU")
     print(f"  convert, 2 workers (dask)       {fps(t_two):8.1f}   speed-up {t_one / t_two:.2f}x "
           f"(goal >= 1.8x); cluster start {t_start:.1f} s not included")
     print(f"  CPU per frame: decode {1e3 * c_dec1 / n_frames:.1f} ms, convert 1 worker "
           f"{1e3 * c_one / n_frames:.1f} ms, 2 workers {1e3 * c_two / n_frames:.1f} ms (workers only; "
           f"2-worker CPU / 1-worker CPU = {c_two / c_one:.2f}: the speed-up free cores would give is "
           f"~{2 * c_one / c_two:.2f}x)")
+    print(f"  readers alone (checked decode into block buffers, no Zarr): {c_read / c_dec1:.3f}x "
+          f"decode CPU; without the PNG CRC pre-check {c_read_nocrc / c_dec1:.3f}x")
     print(f"  convert --workers 2, cold       {fps(t_two_cold):8.1f}   ({t_two_cold:.2f} s incl. cluster start)")
     print(f"  two-worker store byte-identical to one-worker store: {same}")
 

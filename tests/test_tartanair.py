@@ -92,6 +92,50 @@ def test_rgb_round_trip_and_channel_order(tmp_path):
     assert ta.png_size(p) == (5, 7)
 
 
+def test_flow_png_decode_is_exact_for_every_16_bit_value():
+    x = np.arange(65536, dtype=np.uint16)
+    png = np.stack([x, x[::-1], x], axis=-1).reshape(256, 256, 3)
+    flow, mask = ta.decode_flow_png(png)
+    # (v - 32768) / 64 in float64 is exact and a multiple of 1/64 below 512: exact in float32 too
+    np.testing.assert_array_equal(flow[..., 0].ravel(), (x.astype(np.float64) - 32768) / 64)
+    np.testing.assert_array_equal(flow[..., 1].ravel(), (x[::-1].astype(np.float64) - 32768) / 64)
+    np.testing.assert_array_equal(mask.ravel(), np.minimum(x, 255))
+
+
+def test_readers_decode_into_given_buffers(tmp_path):
+    rng = np.random.default_rng(4)
+    rgb = rng.integers(0, 256, size=(5, 7, 3), dtype=np.uint8)
+    depth = rng.uniform(0.1, 50.0, size=(5, 7)).astype(np.float32)
+    flow = (rng.integers(-900, 900, size=(5, 7, 2)) / 64).astype(np.float32)
+    mask = rng.choice(np.array([0, 10, 100], np.uint8), size=(5, 7))
+    ta.write_rgb(tmp_path / "r.png", rgb)
+    ta.write_depth(tmp_path / "d.png", depth)
+    ta.write_flow_png(tmp_path / "f.png", flow, mask)
+    block_rgb, block_depth = np.zeros((2, 5, 7, 3), np.uint8), np.zeros((2, 5, 7), np.float32)
+    block_flow, block_mask = np.zeros((2, 5, 7, 2), np.float32), np.zeros((2, 5, 7), np.uint8)
+    ta.read_rgb(tmp_path / "r.png", (5, 7), out=block_rgb[1])
+    ta.read_depth(tmp_path / "d.png", (5, 7), out=block_depth[1], finite=True)
+    ta.read_flow(tmp_path / "f.png", (5, 7), out=(block_flow[1], block_mask[1]))
+    np.testing.assert_array_equal(block_rgb[1], rgb)
+    np.testing.assert_array_equal(block_depth[1].view(np.uint32), depth.view(np.uint32))
+    np.testing.assert_array_equal(block_flow[1], flow)
+    np.testing.assert_array_equal(block_mask[1], mask)
+    assert not block_rgb[0].any() and not block_depth[0].any() and not block_flow[0].any()
+
+
+def test_infinite_depth_is_read_unless_finite_is_required(tmp_path):
+    d = np.ones((3, 4), np.float32)
+    d[1, 2] = d[2, 3] = np.inf  # sky
+    p = tmp_path / "inf.png"
+    ta.write_depth(p, d)
+    assert np.isinf(ta.read_depth(p)).sum() == 2
+    _raises_naming(lambda: ta.read_depth(p, finite=True), p, "2 non-finite value(s)")
+    neg = tmp_path / "neg.png"
+    d[0, 0] = -np.inf
+    ta.write_depth(neg, d)
+    _raises_naming(lambda: ta.read_depth(neg), neg, "negative values (min -inf)")
+
+
 def test_pose_round_trip(tmp_path):
     rng = np.random.default_rng(4)
     R = Rotation.random(6, random_state=5).as_matrix()

@@ -368,15 +368,19 @@ def _channels(img: np.ndarray) -> int:
     return 1 if img.ndim == 2 else img.shape[2]
 
 
-def read_rgb(path: Path, expected_hw: tuple[int, int] | None = None) -> np.ndarray:
-    """An RGB frame: (H,W,3) uint8 in RGB order. A 4-channel PNG loses its alpha channel."""
+def read_rgb(path: Path, expected_hw: tuple[int, int] | None = None,
+             out: np.ndarray | None = None) -> np.ndarray:
+    """An RGB frame: (H,W,3) uint8 in RGB order. A 4-channel PNG loses its alpha channel.
+
+    ``out``: an (H,W,3) uint8 array to decode into (e.g. a frame of a block), returned.
+    """
     img = read_png_raw(path)
     if img.dtype != np.uint8 or _channels(img) not in (3, 4):
         raise UserError(f"{path}: RGB image has {_channels(img)} channel(s) of {img.dtype}; "
                         "expected 3 channels of uint8")
     _check_size(img, Path(path), expected_hw, "RGB image")
     code = cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else cv2.COLOR_BGR2RGB
-    return cv2.cvtColor(img, code)
+    return cv2.cvtColor(img, code, dst=out)
 
 
 def write_rgb(path: Path, rgb: np.ndarray) -> None:
@@ -387,21 +391,39 @@ def write_rgb(path: Path, rgb: np.ndarray) -> None:
     write_png_raw(path, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
 
 
-def read_depth(path: Path, expected_hw: tuple[int, int] | None = None) -> np.ndarray:
-    """A depth frame: (H,W) float32 z-depth in metres, from 4 uint8 channels as little-endian float32."""
+def read_depth(path: Path, expected_hw: tuple[int, int] | None = None, out: np.ndarray | None = None,
+               finite: bool = False) -> np.ndarray:
+    """A depth frame: (H,W) float32 z-depth in metres, from 4 uint8 channels as little-endian float32.
+
+    Args:
+        out: an (H,W) float32 array to copy the depths into (e.g. a frame of a block), returned;
+            without it the result is a view of the decoded bytes (no copy).
+        finite: also reject infinite depths (``+inf`` sky); NaN and negative depths are always
+            rejected.
+    """
     img = read_png_raw(path)
     if img.dtype != np.uint8 or _channels(img) != 4:
         raise UserError(f"{path}: depth PNG has {_channels(img)} channel(s) of {img.dtype}; expected 4 "
                         "channels of uint8 holding little-endian float32 depth")
     _check_size(img, Path(path), expected_hw, "depth image")
-    depth = np.ascontiguousarray(img).view("<f4")[..., 0].astype(np.float32)
-    if np.isnan(depth).any():
-        raise UserError(f"{path}: depth holds {int(np.isnan(depth).sum())} NaN value(s); expected "
-                        "finite depths in metres")
-    if (depth < 0).any():
-        raise UserError(f"{path}: depth holds negative values (min {float(depth.min()):.4g}); expected "
+    # imdecode returns a fresh contiguous (H,W,4) buffer: reinterpret its bytes in place
+    depth = np.ascontiguousarray(img).view("<f4").reshape(img.shape[:2]).astype(np.float32, copy=False)
+    # two vectorised reductions instead of a boolean mask per check: min is NaN when any value is
+    # NaN and negative when any is negative (-inf included), max is +inf when any is
+    lo = depth.min()
+    if not lo >= 0:
+        if np.isnan(lo):
+            raise UserError(f"{path}: depth holds {int(np.isnan(depth).sum())} NaN value(s); expected "
+                            "finite depths in metres")
+        raise UserError(f"{path}: depth holds negative values (min {float(lo):.4g}); expected "
                         "z-depths >= 0 in metres")
-    return depth
+    if finite and depth.max() == np.inf:
+        raise UserError(f"{path}: depth holds {int(np.isinf(depth).sum())} non-finite value(s); "
+                        "expected finite depths in metres")
+    if out is None:
+        return depth
+    np.copyto(out, depth)
+    return out
 
 
 def write_depth(path: Path, depth_m: np.ndarray) -> None:
@@ -426,10 +448,20 @@ def encode_flow_png(flow_px: np.ndarray, flow_mask: np.ndarray) -> np.ndarray:
     return out
 
 
-def decode_flow_png(png: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Inverse of :func:`encode_flow_png`: ((H,W,2) float32 flow_px, (H,W) uint8 flow_mask)."""
-    flow = (png[..., 0:2].astype(np.float32) - np.float32(FLOW_OFFSET)) / np.float32(FLOW_SCALE)
-    mask = np.minimum(png[..., 2], 255).astype(np.uint8)
+def decode_flow_png(png: np.ndarray, out: tuple[np.ndarray, np.ndarray] | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse of :func:`encode_flow_png`: ((H,W,2) float32 flow_px, (H,W) uint8 flow_mask).
+
+    ``out``: (flow, mask) arrays of those shapes to decode into, returned. ``png / 64 - 512``
+    equals ``(png - 32768) / 64`` bit for bit in float32 (every step is exact for 16-bit
+    integers); done as one converting copy and two in-place passes, no temporaries.
+    """
+    h, w = png.shape[:2]
+    flow, mask = out if out is not None else (np.empty((h, w, 2), np.float32), np.empty((h, w), np.uint8))
+    flow[...] = png[..., 0:2]
+    np.multiply(flow, np.float32(1.0 / FLOW_SCALE), out=flow)
+    np.subtract(flow, np.float32(FLOW_OFFSET / FLOW_SCALE), out=flow)
+    np.minimum(png[..., 2], 255, out=mask, casting="unsafe")
     return flow, mask
 
 
@@ -481,21 +513,29 @@ def _read_flow_npz(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return flow, mask
 
 
-def read_flow(path: Path, expected_hw: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Forward flow of one frame pair: ((H,W,2) float32 flow_px, (H,W) uint8 flow_mask codes)."""
+def read_flow(path: Path, expected_hw: tuple[int, int] | None = None,
+              out: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Forward flow of one frame pair: ((H,W,2) float32 flow_px, (H,W) uint8 flow_mask codes).
+
+    ``out``: (flow, mask) arrays of those shapes to decode into (e.g. frames of a block), returned.
+    """
     path = Path(path)
     if path.suffix == ".npz":
         flow, mask = _read_flow_npz(path)
-    else:
-        png = read_png_raw(path)
-        if png.dtype != np.uint16 or _channels(png) != 3:
-            raise UserError(f"{path}: flow PNG has {_channels(png)} channel(s) of {png.dtype}; expected "
-                            "3 channels of uint16 (u, v, mask)")
-        flow, mask = decode_flow_png(png)
-    _check_size(flow, path, expected_hw, "flow image")
-    if not np.isfinite(flow).all():
-        raise UserError(f"{path}: flow holds non-finite values; expected finite pixel displacements")
-    return flow, mask
+        _check_size(flow, path, expected_hw, "flow image")
+        if not np.isfinite(flow).all():
+            raise UserError(f"{path}: flow holds non-finite values; expected finite pixel displacements")
+        if out is None:
+            return flow, mask
+        np.copyto(out[0], flow)
+        np.copyto(out[1], mask)
+        return out
+    png = read_png_raw(path)
+    if png.dtype != np.uint16 or _channels(png) != 3:
+        raise UserError(f"{path}: flow PNG has {_channels(png)} channel(s) of {png.dtype}; expected "
+                        "3 channels of uint16 (u, v, mask)")
+    _check_size(png, path, expected_hw, "flow image")
+    return decode_flow_png(png, out)  # finite by construction: 16-bit integers / 64
 
 
 # ----------------------------------------------------------------------------- poses

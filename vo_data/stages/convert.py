@@ -7,8 +7,10 @@ Per trajectory (one task, run in parallel over trajectories by :mod:`vo_data.par
    row per frame). Any problem is a :class:`UserError` naming the file.
 2. ``begin_trajectory`` (re-creates a group an interrupted run left incomplete), write the poses
    converted once from the NED body to OpenCV camera axes and ``stamp_s = i / rate_hz``.
-3. Stream the frames: decode ``chunk_frames`` frames of every modality, check them (channels,
-   size, finite), write them as whole chunks. Memory holds one block, whatever T is.
+3. Stream the frames: decode ``chunk_frames`` frames of every modality straight into a block's
+   buffers, check them (CRCs, channels, size, finite), write them as whole chunks; a writer thread
+   writes (compresses) one block while the next one is decoded. Memory holds two blocks,
+   whatever T is.
 4. Record the stage and mark the group complete, as the very last write.
 
 A complete trajectory converted with the same config is skipped, so a rerun after a crash or a
@@ -20,6 +22,7 @@ incomplete, and the run exits non-zero. Fix the file and rerun: only the failed 
 
 from __future__ import annotations
 
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -109,17 +112,38 @@ def _check_headers(paths: list[Path], hw: tuple[int, int], what: str) -> None:
                             "frame 0's RGB image")
 
 
-def _check_depth_finite(depth: np.ndarray, path: Path) -> None:
-    if not np.isfinite(depth).all():
-        raise UserError(f"{path}: depth holds {int((~np.isfinite(depth)).sum())} non-finite value(s); "
-                        "expected finite depths in metres")
-
-
 def _quiet_opencv() -> None:
     """OpenCV logs decoder warnings straight to stderr; a bad PNG must give one line, ours."""
     import cv2.utils.logging
 
     cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+
+
+class _Block:
+    """Buffers for ``chunk_frames`` frames of every modality (reused block after block)."""
+
+    def __init__(self, c: int, h: int, w: int) -> None:
+        self.rgb = np.empty((c, h, w, 3), np.uint8)
+        self.depth = np.empty((c, h, w), np.float32)
+        self.flow = np.empty((c, h, w, 2), np.float32)
+        self.mask = np.empty((c, h, w), np.uint8)
+
+    def write(self, out: dict, start: int, n: int, nf: int) -> int:
+        """Write the first ``n`` frames (``nf`` flows) at frame ``start``; returns ``n``."""
+        if nf > 0:
+            store.write_frames(out["flow_px"], start, self.flow[:nf])
+            store.write_frames(out["flow_mask"], start, self.mask[:nf])
+        store.write_frames(out["rgb"], start, self.rgb[:n])
+        store.write_frames(out["depth_m"], start, self.depth[:n])
+        return n
+
+
+def _wait(pending: Future | None, progress: Callable[[int], None] | None) -> None:
+    """Wait for a block's write (re-raising its error) and count its frames."""
+    if pending is not None:
+        n = pending.result()
+        if progress is not None:
+            progress(n)
 
 
 def convert_trajectory(task: ConvertTask, progress: Callable[[int], None] | None = None) -> Outcome:
@@ -164,29 +188,25 @@ def _write_trajectory(root: zarr.Group, traj: RawTrajectory, cfg: ConvertConfig,
     store.write_frames(out["T_world_cam"], 0, ned_body_to_opencv(T_world_body))
     store.write_frames(out["stamp_s"], 0, np.arange(t, dtype=np.float64) / float(cfg.rate_hz))
 
+    # Two sets of block buffers, used in turn: while a writer thread hands block k to Zarr
+    # (compression runs in Zarr's threads), this thread decodes block k+1 into the other set
+    # (cv2.imdecode releases the GIL). Memory stays two blocks whatever T is, each buffer is
+    # reused (no page faults on fresh ones), and each block's write ends before its buffers are
+    # refilled and before the group is marked complete, so the bytes are those of a serial run.
     c = cfg.chunk_frames
-    # one block of each modality, reused: memory is bounded by chunk_frames whatever T is, and no
-    # page faults on fresh buffers every block
-    rgb = np.empty((c, h, w, 3), np.uint8)
-    depth = np.empty((c, h, w), np.float32)
-    flow = np.empty((c, h, w, 2), np.float32)
-    mask = np.empty((c, h, w), np.uint8)
-    for start, stop in store.iter_chunk_ranges(t, c):
-        n = stop - start
-        for j, i in enumerate(range(start, stop)):
-            rgb[j] = read_rgb(rgb_paths[i], hw)
-            depth[j] = read_depth(depth_paths[i], hw)
-            _check_depth_finite(depth[j], depth_paths[i])
-        nf = min(stop, t - 1) - start
-        for j, i in enumerate(range(start, start + nf)):
-            flow[j], mask[j] = read_flow(flow_paths[i], hw)
-        if nf > 0:
-            store.write_frames(out["flow_px"], start, flow[:nf])
-            store.write_frames(out["flow_mask"], start, mask[:nf])
-        store.write_frames(out["rgb"], start, rgb[:n])
-        store.write_frames(out["depth_m"], start, depth[:n])
-        if progress is not None:
-            progress(n)
+    blocks = [_Block(c, h, w) for _ in range(min(2, -(-t // c)))]
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="convert-write") as writer:
+        pending: Future | None = None
+        for k, (start, stop) in enumerate(store.iter_chunk_ranges(t, c)):
+            b, n, nf = blocks[k % len(blocks)], stop - start, min(stop, t - 1) - start
+            for j, i in enumerate(range(start, stop)):  # decoded straight into the block's frames
+                read_rgb(rgb_paths[i], hw, out=b.rgb[j])
+                read_depth(depth_paths[i], hw, out=b.depth[j], finite=True)
+            for j, i in enumerate(range(start, start + nf)):
+                read_flow(flow_paths[i], hw, out=(b.flow[j], b.mask[j]))
+            _wait(pending, progress)  # block k-1 written: its buffers are free for block k+1
+            pending = writer.submit(b.write, out, start, n, nf)
+        _wait(pending, progress)
     store.append_stage(group, STAGE, stage_config(cfg), __version__)
     store.mark_complete(group)
     return t
