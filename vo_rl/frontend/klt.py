@@ -105,6 +105,15 @@ def _residual(img, r00, s, win, wp, w00, w01, w10, w11, tmpl, tgx, tgy):
     return b1, b2
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _fixed_weights(a, b, one, wscale):
+    """OpenCV's 14-bit fixed-point bilinear weights of the fractional offset (a, b); they sum to 2^14."""
+    w00 = np.int32(np.rint((one - a) * (one - b) * wscale))
+    w01 = np.int32(np.rint(a * (one - b) * wscale))
+    w10 = np.int32(np.rint((one - a) * b * wscale))
+    return w00, w01, w10, np.int32(16384) - w00 - w01 - w10
+
+
 @njit(cache=True, nogil=True)
 def _lk_kernel(prev_img, prev_gx, prev_gy, next_img, offset, height, width, stride, pad,
                max_level, prev_pts, next_pts, win, max_iter, eps_sq, min_eig, status, iters):
@@ -151,10 +160,7 @@ def _lk_kernel(prev_img, prev_gx, prev_gy, next_img, offset, height, width, stri
                 continue
             a = px - np.float32(ipx)
             b = py - np.float32(ipy)
-            w00 = np.int32(np.rint((one - a) * (one - b) * wscale))
-            w01 = np.int32(np.rint(a * (one - b) * wscale))
-            w10 = np.int32(np.rint((one - a) * b * wscale))
-            w11 = np.int32(16384) - w00 - w01 - w10
+            w00, w01, w10, w11 = _fixed_weights(a, b, one, wscale)
             r00 = base + ipy * s + ipx
             sa11, sa12, sa22 = _template(prev_img, prev_gx, prev_gy, r00, s, win, wp,
                                          np.float32(w00), np.float32(w01), np.float32(w10),
@@ -182,10 +188,7 @@ def _lk_kernel(prev_img, prev_gx, prev_gy, next_img, offset, height, width, stri
                     break
                 a = nx - np.float32(inx)
                 b = ny - np.float32(iny)
-                v00 = np.int32(np.rint((one - a) * (one - b) * wscale))
-                v01 = np.int32(np.rint(a * (one - b) * wscale))
-                v10 = np.int32(np.rint((one - a) * b * wscale))
-                v11 = np.int32(16384) - v00 - v01 - v10
+                v00, v01, v10, v11 = _fixed_weights(a, b, one, wscale)
                 sb1, sb2 = _residual(next_img, base + iny * s + inx, s, win, wp, np.float32(v00),
                                      np.float32(v01), np.float32(v10), np.float32(v11), tmpl, tgx, tgy)
                 b1 = sb1 * flt_scale
