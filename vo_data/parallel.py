@@ -69,6 +69,11 @@ def _run_client(client: Any, fn: Callable[..., Any], tasks: Sequence[Any],
     return results
 
 
+def runs_serially(workers: int, scheduler: str | None, n_tasks: int) -> bool:
+    """Whether :func:`run_tasks` runs the tasks in this process (no dask, live progress)."""
+    return scheduler is None and (workers == 1 or n_tasks <= 1)
+
+
 def run_tasks(
     fn: Callable[..., Any],
     tasks: Sequence[Any],
@@ -93,7 +98,7 @@ def run_tasks(
     """
     if workers < 1:
         raise UserError(f"--workers = {workers}: expected at least 1")
-    if scheduler is None and (workers == 1 or len(tasks) <= 1):
+    if runs_serially(workers, scheduler, len(tasks)):
         return _run_serial(fn, tasks, on_done, progress)
 
     from distributed import Client, LocalCluster

@@ -41,8 +41,9 @@ from vo_data.config import check_choice, check_range, config_to_dict
 from vo_data.errors import UserError
 from vo_data.noise import frame_rng, gamma_noise
 from vo_data.regimes import Regime
+from vo_data.parallel import runs_serially
 from vo_data.stages.runner import (FAILED, SKIPPED, Outcome, StageReport, complete_group, resolve_url,
-                                   run_stage, runs_serially)
+                                   run_stage)
 
 STAGE = "augment"
 DONE = "augmented"

@@ -66,11 +66,6 @@ class StageReport:
               f"complete, {self.count(FAILED)} failed")
 
 
-def runs_serially(workers: int, scheduler: str | None, n_tasks: int) -> bool:
-    """Whether :func:`vo_data.parallel.run_tasks` runs the tasks in this process (no dask)."""
-    return scheduler is None and (workers == 1 or n_tasks <= 1)
-
-
 def resolve_url(url: str, workers: int, scheduler: str | None) -> str:
     """A store URL every worker can open: local paths made absolute (workers may run elsewhere).
 
@@ -145,7 +140,7 @@ def run_stage(fn: Callable[..., Outcome], tasks: Sequence[Any], totals: Sequence
         workers, scheduler: as for :func:`vo_data.parallel.run_tasks`.
         show_progress: show the bar (on a terminal only).
     """
-    from vo_data.parallel import run_tasks
+    from vo_data.parallel import run_tasks, runs_serially
 
     serial = runs_serially(workers, scheduler, len(tasks))
     with _progress_bar(stage) as bar:

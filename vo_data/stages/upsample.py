@@ -29,8 +29,9 @@ from vo_data import __version__, store
 from vo_data.config import check_range, config_to_dict
 from vo_data.errors import UserError
 from vo_data.render import RenderConfig
+from vo_data.parallel import runs_serially
 from vo_data.stages.runner import (FAILED, SKIPPED, Outcome, StageReport, complete_group, finished_frames,
-                                   resolve_url, run_stage, runs_serially)
+                                   resolve_url, run_stage)
 
 STAGE = "upsample"
 DONE = "upsampled"
