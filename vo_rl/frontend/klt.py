@@ -32,6 +32,13 @@ from vo_rl.frontend.pyramid import Pyramid
 LANES = 16  # window rows are processed in chunks of 16 pixels (one AVX-512 / two AVX2 vectors)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _bilerp_fixed(p00, p01, p10, p11, w00, w01, w10, w11, rnd, scale):
+    """OpenCV's fixed-point bilinear sample: weighted sum of the 4 neighbours, rounded and scaled down."""
+    return np.floor((np.float32(p00) * w00 + np.float32(p01) * w01
+                     + np.float32(p10) * w10 + np.float32(p11) * w11 + rnd) * scale)
+
+
 @njit(cache=True, nogil=True, fastmath=True)
 def _template(img, gx, gy, r00, s, win, wp, w00, w01, w10, w11, lane_mask, tmpl, tgx, tgy):
     """Bilinear window of the previous level (x32) and its gradients; structure-tensor sums.
@@ -63,14 +70,11 @@ def _template(img, gx, gy, r00, s, win, wp, w00, w01, w10, w11, lane_mask, tmpl,
             ty_row = tgy[o:o + LANES]
             m_row = lane_mask[c:c + LANES]
             for x in range(LANES):
-                iv = np.floor((np.float32(i0[x]) * w00 + np.float32(i0[x + 1]) * w01
-                               + np.float32(i1[x]) * w10 + np.float32(i1[x + 1]) * w11 + r9) * s9)
-                gxv = np.floor((np.float32(gx0[x]) * w00 + np.float32(gx0[x + 1]) * w01
-                                + np.float32(gx1[x]) * w10 + np.float32(gx1[x + 1]) * w11 + r14)
-                               * s14) * m_row[x]
-                gyv = np.floor((np.float32(gy0[x]) * w00 + np.float32(gy0[x + 1]) * w01
-                                + np.float32(gy1[x]) * w10 + np.float32(gy1[x + 1]) * w11 + r14)
-                               * s14) * m_row[x]
+                iv = _bilerp_fixed(i0[x], i0[x + 1], i1[x], i1[x + 1], w00, w01, w10, w11, r9, s9)
+                gxv = _bilerp_fixed(gx0[x], gx0[x + 1], gx1[x], gx1[x + 1], w00, w01, w10, w11,
+                                    r14, s14) * m_row[x]
+                gyv = _bilerp_fixed(gy0[x], gy0[x + 1], gy1[x], gy1[x + 1], w00, w01, w10, w11,
+                                    r14, s14) * m_row[x]
                 t_row[x] = iv
                 tx_row[x] = gxv
                 ty_row[x] = gyv
@@ -97,8 +101,7 @@ def _residual(img, r00, s, win, wp, w00, w01, w10, w11, tmpl, tgx, tgy):
             tx_row = tgx[o:o + LANES]
             ty_row = tgy[o:o + LANES]
             for x in range(LANES):
-                jv = np.floor((np.float32(j0[x]) * w00 + np.float32(j0[x + 1]) * w01
-                               + np.float32(j1[x]) * w10 + np.float32(j1[x + 1]) * w11 + r9) * s9)
+                jv = _bilerp_fixed(j0[x], j0[x + 1], j1[x], j1[x + 1], w00, w01, w10, w11, r9, s9)
                 diff = jv - t_row[x]
                 b1 += diff * tx_row[x]
                 b2 += diff * ty_row[x]
