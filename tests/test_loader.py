@@ -164,20 +164,31 @@ def test_same_seed_same_stream_and_reseed_restarts(coded_store):
 def test_reads_whole_chunks_and_prefetches_the_next(coded_store, monkeypatch):
     from vo_rl import loader
 
-    loads = []
-    real = loader.ChunkReader._load
+    # Records what was loaded and what was requested for background loading; the assertions wait
+    # for every in-flight load first, so they hold however the prefetch thread is scheduled.
+    loads, requests = [], []
+    real_load, real_request = loader.ChunkReader._load, loader.ChunkReader.request
     monkeypatch.setattr(loader.ChunkReader, "_load",
-                        lambda self, k: (loads.append((self._array.path, k)), real(self, k))[1])
+                        lambda self, k: (loads.append((self._array.path, k)), real_load(self, k))[1])
+    monkeypatch.setattr(loader.ChunkReader, "request",
+                        lambda self, k: (requests.append((self._array.path, k)), real_request(self, k))[1])
     refs = resolve_split([coded_store], SplitConfig(train=("*/P000",)), "train")
     stream = RegimeStream(refs, LoaderConfig(shuffle=False), seed=0)
     for _ in range(9):
         f = stream.next()
+    readers = list(stream._current.readers.values())
     reader = stream._current.readers[f.regime.array_path]
     assert reader.chunk_len == 8
     assert max(reader.cached_chunks()) <= 2 and len(reader.cached_chunks()) <= 2  # never the whole trajectory
+    flow_requests = [k for p, k in requests if p.endswith("flow_px")]
+    assert 1 in flow_requests                        # the next chunk was asked for ahead of use
+    for r in readers:                                # let in-flight loads finish before counting
+        for chunk in list(r._chunks.values()):
+            if isinstance(chunk, loader.Future):
+                chunk.result()
     flow_loads = [k for p, k in loads if p.endswith("flow_px")]
     assert len(flow_loads) == len(set(flow_loads))  # each chunk read once
-    assert 1 in flow_loads                          # the next chunk was prefetched
+    assert 1 in flow_loads                          # ... and read by the prefetch thread
 
 
 def test_split_errors(coded_store):
