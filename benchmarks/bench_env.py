@@ -53,7 +53,7 @@ def _actions(steps: int, seed: int) -> np.ndarray:
 
 def _plan(refs, enc_dir: str, enc_id: str, actions: np.ndarray, seed: int) -> list:
     """[(trajectory, frame, regime, action)] an env seeded ``seed`` processes for ``actions``."""
-    from vo_rl.env import EnvConfig, FrontendEnv
+    from vo_rl.rl.env import EnvConfig, FrontendEnv
 
     env = FrontendEnv(refs, EnvConfig(), seed=seed, encoder_dir=enc_dir, encoder_id=enc_id)
     _, info = env.reset(seed=seed)
@@ -78,10 +78,10 @@ def bench_env(store: str, enc_dir: str, enc_id: str, steps: int, block: int, see
     machine; the sums of the block times are compared.
     """
     from vo_data import store as vstore
-    from vo_rl import params as P
-    from vo_rl.env import EnvConfig, FrontendEnv
+    from vo_rl.scoring import params as P
+    from vo_rl.rl.env import EnvConfig, FrontendEnv
     from vo_rl.frontend import KLTFrontend
-    from vo_rl.splits import SplitConfig, resolve_split
+    from vo_rl.streams.splits import SplitConfig, resolve_split
 
     refs = resolve_split([store], SplitConfig(), "train")
     actions = _actions(steps, seed)
@@ -118,10 +118,10 @@ def bench_train(store: str, enc_dir: str, enc_id: str, n_envs: int, total: int) 
     warm-up rollout + update first (worker start, numba loading), then ``total`` timed."""
     from stable_baselines3 import PPO
 
-    from vo_rl.policy import PrivilegedCriticPolicy
-    from vo_rl.splits import resolve_split
-    from vo_rl.train import load_train_config, make_vec_env, ppo_kwargs
-    from vo_rl.train_callbacks import TorchThreads
+    from vo_rl.rl.policy import PrivilegedCriticPolicy
+    from vo_rl.streams.splits import resolve_split
+    from vo_rl.rl.train import load_train_config, make_vec_env, ppo_kwargs
+    from vo_rl.rl.callbacks import TorchThreads
 
     cfg = load_train_config(REPO / "configs" / "train.yaml", overrides={
         "n_envs": n_envs, "total_steps": total, "encoder": enc_dir,
@@ -162,8 +162,8 @@ def main() -> None:
 
     import torch
 
-    from vo_rl.embed import embed_store
-    from vo_rl.encoder import ImageEncoder, freeze, save_encoder
+    from vo_rl.encoder.embed import embed_store
+    from vo_rl.encoder.model import ImageEncoder, freeze, save_encoder
 
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     with tempfile.TemporaryDirectory(prefix="bench_env_") as tmp:

@@ -178,7 +178,7 @@ def runtime_model_fit(frames, cfg, K, settings: int, seed: int = 0) -> str:
     Each setting (patch size, FAST and RANSAC thresholds drawn from the action space) runs a
     fresh frontend over a random stretch of 15 frames; even settings fit, odd ones test.
     """
-    from vo_rl import runtime_model as rm
+    from vo_rl.scoring import runtime_model as rm
 
     rng = np.random.default_rng(seed)
     rows = []

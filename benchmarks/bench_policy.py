@@ -1,7 +1,7 @@
 """Benchmark: batch-1 latency of the deployable policy (encoder + actor + action->parameters).
 
 The paper reports about 100 us per inference on an embedded NVIDIA device. This script times the
-exported graph (:class:`vo_rl.export.DeployablePolicy`) at batch 1 on
+exported graph (:class:`vo_rl.rl.export.DeployablePolicy`) at batch 1 on
 
 * CPU, torch (eager, ``no_grad``) with 1 thread and with torch's default threads;
 * CPU, onnxruntime (the ONNX export, 1 intra-op thread and the default);
@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import resource
-import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -33,16 +32,16 @@ from torch import nn
 
 def _policy(run: str | None):
     """(DeployablePolicy, ObsLayout) from a run, or the paper's sizes with fresh weights."""
-    from vo_rl.export import DeployablePolicy, ObsLayout, load_deployable
+    from vo_rl.rl.export import DeployablePolicy, ObsLayout, load_deployable
 
     if run:
         deploy, layout, _ = load_deployable(run)
         return deploy, layout
     from gymnasium import spaces
 
-    from vo_rl import env as venv
-    from vo_rl.encoder import ImageEncoder
-    from vo_rl.policy import DeterministicActor, PrivilegedCriticPolicy
+    from vo_rl.rl import env as venv
+    from vo_rl.encoder.model import ImageEncoder
+    from vo_rl.rl.policy import DeterministicActor, PrivilegedCriticPolicy
 
     torch.manual_seed(0)
     policy = PrivilegedCriticPolicy(venv.observation_space(venv.EnvConfig()),
@@ -101,7 +100,7 @@ def main() -> None:
     ap.add_argument("--run", default=None, help="A run directory of `vo-rl train` (default: fresh weights).")
     args = ap.parse_args()
 
-    from vo_rl.export import example_inputs, export_onnx
+    from vo_rl.rl.export import example_inputs, export_onnx
 
     deploy, layout = _policy(args.run)
     image, state = example_inputs(layout, args.size, args.size, "uint8")

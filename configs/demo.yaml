@@ -1,4 +1,4 @@
-# `make demo`: the paper's settings (vo_rl.train.TrainConfig defaults) scaled down to fixture
+# `make demo`: the paper's settings (vo_rl.rl.train.TrainConfig defaults) scaled down to fixture
 # scenes on a 2-core machine. Only what differs from the defaults is written here.
 train:
   total_steps: 6144

@@ -1,4 +1,4 @@
-# Frontend runtime model (seed paper, Table II), loaded by vo_rl.runtime_model.RuntimeModelConfig.
+# Frontend runtime model (seed paper, Table II), loaded by vo_rl.scoring.runtime_model.RuntimeModelConfig.
 # tau_update = tau_c + nu1 n_klt + nu2 w^2 + nu3 n_klt w^2 + nu4 n_ransac + nu5 N_ransac + nu6 n_ransac N_ransac
 # `vo-rl calibrate-runtime STORE --out configs/runtime_model.local.yaml` writes the same keys for this machine.
 runtime_model:

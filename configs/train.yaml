@@ -1,7 +1,7 @@
-# Training of the adaptive frontend, loaded by vo_rl.train.TrainConfig (section `train`).
+# Training of the adaptive frontend, loaded by vo_rl.rl.train.TrainConfig (section `train`).
 # Defaults are the seed paper's ("Training Details", Table III). Other sections (`demo`) are
 # partial overrides merged over `train`: `vo-rl train ... --section demo`.
-# `pretrain` configures `vo-rl pretrain-encoder` (vo_rl.bandit.PretrainConfig).
+# `pretrain` configures `vo-rl pretrain-encoder` (vo_rl.encoder.pretrain.PretrainConfig).
 train:
   total_steps: 50000000        # environment transitions (5e7)
   n_envs: 256                  # parallel environments

@@ -40,7 +40,7 @@ def encoder_dir(tmp_path_factory) -> str:
     """A frozen, randomly initialised (seeded) encoder saved as `vo-rl pretrain-encoder` would."""
     import torch
 
-    from vo_rl.encoder import ImageEncoder, freeze, save_encoder
+    from vo_rl.encoder.model import ImageEncoder, freeze, save_encoder
 
     torch.manual_seed(0)
     d = tmp_path_factory.mktemp("enc") / "enc"

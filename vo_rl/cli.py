@@ -9,9 +9,8 @@ import sys
 
 import typer
 
-from vo_rl import __version__
 from vo_data.cli_app import make_app, run_app
-from vo_data.errors import UserError
+from vo_rl import __version__
 
 app = make_app("vo-rl", "Adaptive KLT frontend: track, reward, train (PPO), baselines, evaluate, export.", __version__)
 
@@ -48,10 +47,10 @@ def track(
 
     from vo_data.config import check_choice, load_yaml_config
     from vo_data.regimes import Regime
+    from vo_rl.evaluation.track import run_track, summary_table
     from vo_rl.frontend.config import FrontendConfig, FrontendParams, load_frontend_preset
-    from vo_rl.reward import RewardConfig
-    from vo_rl.runtime_model import RuntimeModelConfig
-    from vo_rl.track import run_track, summary_table
+    from vo_rl.scoring.reward import RewardConfig
+    from vo_rl.scoring.runtime_model import RuntimeModelConfig
 
     check_choice("--regime", regime, [r.value for r in Regime])
     if preset is not None:
@@ -97,7 +96,8 @@ def calibrate_runtime(
     from rich.console import Console
 
     from vo_data.config import check_choice
-    from vo_rl.calibrate import CalibrationConfig, Clock, calibrate_runtime as run, report_tables
+    from vo_rl.evaluation.calibrate import CalibrationConfig, Clock, report_tables
+    from vo_rl.evaluation.calibrate import calibrate_runtime as run
     from vo_rl.frontend.config import FrontendConfig, load_frontend_preset
 
     fcfg = load_frontend_preset(preset)[0] if preset is not None else FrontendConfig()
@@ -127,7 +127,8 @@ def pretrain_encoder(
     Context = frame + a sampled FAST threshold, action = KLT patch size, reward = minus the mean
     feature drift against ground-truth flow (gamma 0, one step per frame pair).
     """
-    from vo_rl.bandit import load_pretrain_config, pretrain_encoder as run
+    from vo_rl.encoder.pretrain import load_pretrain_config
+    from vo_rl.encoder.pretrain import pretrain_encoder as run
 
     cfg = load_pretrain_config(config, {"steps": steps, "seed": seed, "device": device})
     enc_id = run(stores, cfg, out, progress=not quiet)
@@ -151,7 +152,7 @@ def embed(
 
     from vo_data.config import check_choice
     from vo_data.regimes import Regime
-    from vo_rl.embed import embed_store
+    from vo_rl.encoder.embed import embed_store
 
     for r in regime or []:
         check_choice("--regime", r, [m.value for m in Regime])
@@ -169,7 +170,7 @@ def train(
     data: list[str] = typer.Option(..., "--data", help="Store(s) with the split's trajectories "
                                    "(repeat for several stores, e.g. 10/20/40 Hz)."),
     config: str = typer.Option("configs/train.yaml", "--config", help="Training YAML (see configs/train.yaml)."),
-    out: str = typer.Option(..., "--out", help="Run directory, e.g. runs/NAME (layout: vo_rl/train.py)."),
+    out: str = typer.Option(..., "--out", help="Run directory, e.g. runs/NAME (layout: vo_rl/rl/train.py)."),
     section: str = typer.Option("train", "--section",
                                 help="Config section: `train`, or an override section such as `demo`."),
     total_steps: int = typer.Option(None, "--total-steps", min=1, help="Transitions to train for."),
@@ -183,7 +184,8 @@ def train(
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Train the adaptive-frontend policy with PPO (privileged critic), checkpoints and tensorboard logs."""
-    from vo_rl.train import load_train_config, train as run
+    from vo_rl.rl.train import load_train_config
+    from vo_rl.rl.train import train as run
 
     overrides = {"total_steps": total_steps, "n_envs": n_envs, "seed": seed, "device": device,
                  "encoder": encoder, "vec_env": "dummy" if dummy_vec_env else None}
@@ -209,7 +211,7 @@ def pso(
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Particle swarm optimisation of ONE static (FAST, patch, RANSAC) over the RL reward on a split."""
-    from vo_rl.baselines import PSOConfig, optimise_static
+    from vo_rl.baselines.pso import PSOConfig, optimise_static
 
     cfg = PSOConfig(budget=budget, particles=particles, seed=seed, workers=workers)
     res = optimise_static(data, config, section, split, s, cfg, out, progress=not quiet)
@@ -245,7 +247,8 @@ def evaluate(
 
     Repeated values: `--rates 10 --rates 20` or `--rates 10 20`.
     """
-    from vo_rl.evaluate import EvalConfig, evaluate as run
+    from vo_rl.evaluation.evaluate import EvalConfig
+    from vo_rl.evaluation.evaluate import evaluate as run
 
     cfg = EvalConfig(data=tuple(data), policies=tuple(policy), out=out, split=split,
                      rates_hz=tuple(rates), s=tuple(s), seed=seed, config=config or "",
@@ -267,7 +270,7 @@ def export(
     width: int = typer.Option(None, "--width", min=8, help="Example image width (default: training frames)."),
 ) -> None:
     """Export the deterministic policy (encoder + actor + action->parameters) with a JSON spec."""
-    from vo_rl.export import export_run
+    from vo_rl.rl.export import export_run
 
     res = export_run(run_dir, format, out, image_dtype=image_dtype, height=height, width=width)
     print(f"{res['model']} + {res['spec'].name}: max |action - torch| = {res['max_abs_diff']:.2e}, "

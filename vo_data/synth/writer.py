@@ -21,7 +21,6 @@ present with the record of exactly its contents.
 from __future__ import annotations
 
 import json
-import os
 import re
 import shutil
 from dataclasses import dataclass, field
@@ -29,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vo_data import atomic
 from vo_data import tartanair as ta
 from vo_data.config import check_range
 from vo_data.errors import UserError
@@ -148,10 +148,7 @@ def _read_json(path: Path) -> dict | None:
 
 def _write_record(path: Path, record: dict) -> None:
     """Replace the record at ``path`` atomically (a crash leaves the old one or the new one)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(record, indent=1) + "\n")
-    os.replace(tmp, path)
+    atomic.write_text(path, json.dumps(record, indent=1) + "\n")
 
 
 def _existing_record(final: Path, record: Path) -> dict | None:
@@ -168,8 +165,15 @@ def write_synth(out_root: Path, cfg: SynthConfig, progress: bool = True) -> Synt
         UserError: a trajectory folder exists with other parameters (or without a record, so not
             from synth) and ``cfg.overwrite`` is false; ``out_root`` is a file.
     """
-    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn,
-                               TimeElapsedColumn, TimeRemainingColumn)
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        SpinnerColumn,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     out_root = Path(out_root)
     if out_root.exists() and not out_root.is_dir():

@@ -9,8 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from vo_rl.frontend.config import (FrontendConfig, FrontendParams, HistogramMethod,
-                                   load_frontend_preset)
+from vo_rl.frontend.config import FrontendConfig, FrontendParams, HistogramMethod, load_frontend_preset
 
 __all__ = ["FrontendConfig", "FrontendParams", "HistogramMethod", "load_frontend_preset",
            "KLTFrontend", "UpdateResult"]

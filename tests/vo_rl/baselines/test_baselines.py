@@ -1,0 +1,138 @@
+"""PSO on synthetic objectives with known optima, and the static presets."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vo_data.errors import UserError
+from vo_rl.baselines.presets import OPENVINS_DEFAULTS, static_params
+from vo_rl.baselines.pso import PSOConfig, maximize_pso
+
+OPTIMUM = np.array([0.3, -0.45, 0.6])
+
+
+def neg_sphere(action: np.ndarray) -> float:
+    """Maximum 0 at OPTIMUM."""
+    return -float(np.sum((np.asarray(action) - OPTIMUM) ** 2))
+
+
+def neg_rastrigin(action: np.ndarray) -> float:
+    """Shifted Rastrigin (A = 10, scaled to [-1, 1]^3), global maximum 0 at OPTIMUM only."""
+    z = 2.5 * (np.asarray(action) - OPTIMUM)
+    return -float(10 * z.size + np.sum(z * z - 10 * np.cos(2 * np.pi * z)))
+
+
+def test_pso_finds_quadratic_optimum_in_parallel():
+    res = maximize_pso(neg_sphere, PSOConfig(budget=300, particles=12, seed=1, workers=2))
+    assert np.abs(res.best_action - OPTIMUM).max() < 0.05
+    assert res.best_reward > -1e-3
+    assert res.best_reward > res.initial_best_reward
+    assert res.rewards.shape == (300,) and res.actions.shape == (300, 3)
+    assert np.all(np.abs(res.actions) <= 1.0)
+    # The reported best really is the objective at the reported action.
+    assert res.best_reward == pytest.approx(neg_sphere(res.best_action))
+
+
+def test_pso_beats_random_search_on_rastrigin():
+    # Rastrigin traps a gbest swarm in local optima now and then, so the property tested is the
+    # one PSO is for: with the same budget it beats uniform random search, on every seed.
+    for seed in range(5):
+        res = maximize_pso(neg_rastrigin, PSOConfig(budget=300, particles=15, seed=seed, workers=1))
+        rand = np.random.default_rng(seed).uniform(-1.0, 1.0, (300, 3))
+        assert res.best_reward > max(neg_rastrigin(a) for a in rand)
+        assert res.best_reward > res.initial_best_reward
+
+
+def test_pso_same_seed_same_swarm_and_workers_do_not_matter():
+    cfg = PSOConfig(budget=48, particles=8, seed=3, workers=1)
+    a = maximize_pso(neg_sphere, cfg)
+    b = maximize_pso(neg_sphere, PSOConfig(budget=48, particles=8, seed=3, workers=2))
+    c = maximize_pso(neg_sphere, PSOConfig(budget=48, particles=8, seed=4, workers=1))
+    np.testing.assert_array_equal(a.actions, b.actions)
+    assert not np.array_equal(a.actions, c.actions)
+
+
+def test_pso_memoises_equal_keys():
+    calls = []
+
+    def counted(action):
+        calls.append(1)
+        return neg_sphere(np.round(action, 1))
+
+    res = maximize_pso(counted, PSOConfig(budget=60, particles=6, seed=0, workers=1),
+                       key=lambda a: tuple(np.round(a, 1)))
+    assert len(calls) == res.n_unique <= 60
+    assert res.n_unique < 60  # the swarm converges onto repeated 0.1-grid cells
+    np.testing.assert_allclose(res.rewards, [neg_sphere(np.round(a, 1)) for a in res.actions])
+
+
+def test_pso_config_is_validated():
+    with pytest.raises(UserError, match="budget"):
+        PSOConfig(budget=3, particles=8)
+    with pytest.raises(UserError, match="particles"):
+        PSOConfig(particles=1)
+
+
+def test_static_presets(tmp_path):
+    p = static_params("openvins")
+    assert (p.fast_threshold, p.patch_size, p.ransac_px) == (20, 15, 2.0)
+    assert OPENVINS_DEFAULTS == {"fast_threshold": 20, "patch_size": 15, "ransac_px": 2.0}
+    p = static_params("30, 21, 1.5")
+    assert (p.fast_threshold, p.patch_size, p.ransac_px) == (30, 21, 1.5)
+    f = tmp_path / "mine.yaml"
+    f.write_text("fast_threshold: 50\nmin_px_dist: 15\n")
+    p = static_params(str(f))
+    assert (p.fast_threshold, p.patch_size, p.ransac_px) == (50, 15, 2.0)
+    f.write_text("frontend:\n  fast_threshold: 25\n  patch_size: 11\n")
+    assert static_params(str(f)).patch_size == 11
+    with pytest.raises(UserError, match="no such preset"):
+        static_params("nonexistent")
+    with pytest.raises(UserError, match="patch_size"):
+        static_params("20,14,2.0")
+    with pytest.raises(UserError, match="fast_threshold"):
+        static_params("300,15,2.0")
+
+
+def test_dataset_presets_from_configs():
+    # OpenVINS dataset configs (fast thresholds): euroc 20, tum_vi 20, uzhfpv indoor 50, outdoor 25.
+    for name, fast in (("euroc", 20), ("tum_vi", 20), ("uzhfpv_indoor", 50), ("uzhfpv_indoor_45", 50),
+                       ("uzhfpv_outdoor", 25), ("uzhfpv_outdoor_45", 50)):
+        p = static_params(name)
+        assert (p.fast_threshold, p.patch_size, p.ransac_px) == (fast, 15, 2.0), name
+
+
+def test_pso_on_fixture_data_improves_the_training_reward(tmp_path):
+    """`vo-rl pso` end to end on a fixture store: the result beats its initial swarm."""
+    import subprocess
+    import sys
+
+    import yaml
+
+    from conftest import make_fixture_store
+    from vo_rl.baselines.pso import load_pso_result
+    from vo_rl.rl.rollout import StaticController, mean_reward, play
+    from vo_rl.streams.splits import resolve_split
+    from vo_rl.rl.train import load_train_config
+
+    store = make_fixture_store(tmp_path / "data", trajectories=2, frames=12, size=64)
+    cfg = tmp_path / "train.yaml"
+    cfg.write_text(yaml.safe_dump({"train": {
+        "splits": {"train": ["*/P000"], "test": ["*/P001"]},
+        "env": {"loader": {"schedule": {"min_hold": 3, "max_hold": 6}}}}}))
+    out = tmp_path / "pso.yaml"
+    proc = subprocess.run([sys.executable, "-m", "vo_rl.cli", "pso", "--data", store, "--config", str(cfg),
+                           "--out", str(out), "--budget", "30", "--particles", "6", "--workers", "1",
+                           "--seed", "0", "--s", "3", "--quiet"], capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    res = load_pso_result(out)
+    assert res["reward"] > res["initial_swarm"]["best_reward"]
+    assert res["s"] == 3.0 and res["split"] == "train" and res["budget"] == 30 and res["seed"] == 0
+    assert res["n_frames"] == 12 and res["trajectories"][0].endswith("Fixture/Data_easy/P000")
+    # The recorded reward is the training split's mean reward of the recorded parameters.
+    tc = load_train_config(cfg)
+    env_cfg = tc.env.__class__(**{**tc.env.__dict__, "reward": tc.env.reward.__class__(s=3.0)})
+    refs = resolve_split([store], tc.splits, "train")
+    again = mean_reward(play(refs, env_cfg, 0, StaticController(res["frontend_params"])))
+    assert again == pytest.approx(res["reward"], abs=1e-12)

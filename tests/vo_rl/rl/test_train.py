@@ -1,0 +1,218 @@
+"""Training: the paper's defaults, config errors, a tiny end-to-end run (spawned workers), resume
+after SIGKILL, and the learning test (beats uniformly random actions on regime-dependent data)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from vo_data.errors import UserError
+from vo_rl.rl.train import TrainConfig, latest_checkpoint, load_run, load_train_config
+
+REPO = Path(__file__).resolve().parents[3]
+CONFIG = REPO / "configs" / "train.yaml"
+VO_RL = [sys.executable, "-m", "vo_rl.cli"]
+
+
+def test_yaml_defaults_are_the_papers():
+    cfg = load_train_config(CONFIG)
+    p = cfg.ppo
+    assert (p.gamma, p.gae_lambda, p.n_epochs, p.clip_range, p.ent_coef) == (0.99, 0.95, 5, 0.2, 0.001)
+    assert (cfg.n_envs, p.n_steps, p.batch_size) == (256, 128, 2048)
+    assert p.net_pi == (256, 256) and p.net_vf == (256, 256)
+    assert (p.lr_start, p.lr_end) == (1e-4, 1e-5) and cfg.total_steps == 50_000_000
+    s = cfg.env.loader.schedule
+    assert s.probabilities == (0.4, 0.3, 0.3) and (s.min_hold, s.max_hold) == (16, 64)
+    assert cfg.env.fourier_bands == 17 and cfg.env.reward.s == 1.0 and cfg.env.updates_per_step == 1
+    assert cfg == TrainConfig(encoder="")  # the YAML spells out the dataclass defaults
+
+
+def test_config_errors(tmp_path):
+    with pytest.raises(UserError, match="batch_size"):
+        load_train_config(CONFIG, overrides={"n_envs": 2})          # 2 x 128 < 2048
+    with pytest.raises(UserError, match="no section"):
+        load_train_config(CONFIG, "nope")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("train:\n  ppo:\n    gama: 0.9\n")
+    with pytest.raises(UserError, match="gama"):
+        load_train_config(bad)
+    bad.write_text("train:\n  env:\n    reward:\n      s: -1\n")
+    with pytest.raises(UserError, match="s = -1"):
+        load_train_config(bad)
+
+
+def _tiny_config(tmp_path: Path, **train) -> Path:
+    """A YAML whose `train` section is the repo's with tiny-run overrides."""
+    data = yaml.safe_load(CONFIG.read_text())
+    data["tiny"] = {"n_envs": 2, "checkpoint_every": 128,
+                    "ppo": {"n_steps": 64, "batch_size": 64, "n_epochs": 2,
+                            "net_pi": [32, 32], "net_vf": [32, 32]}, **train}
+    path = tmp_path / "train.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def _run_cli(args, **kw):
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.run(VO_RL + args, cwd=REPO, env=env, capture_output=True, text=True, **kw)
+
+
+@pytest.mark.slow
+def test_tiny_training_run_end_to_end(fixture_store, encoder_dir, tmp_path):
+    cfg_path = _tiny_config(tmp_path)
+    run = tmp_path / "runs" / "tiny"
+    proc = _run_cli(["train", "--data", fixture_store, "--config", str(cfg_path), "--section", "tiny",
+                     "--out", str(run), "--total-steps", "256", "--encoder", encoder_dir, "--quiet"],
+                    timeout=400)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    for name in ("config.yaml", "run.json", "split.json", "env.json", "model.zip", "final.json",
+                 "encoder/encoder.pt", "encoder/encoder.json"):
+        assert (run / name).is_file(), name
+    assert list((run / "tb").rglob("events.out.tfevents.*"))
+    assert latest_checkpoint(run).name == "ckpt_128_steps.zip"
+    final = json.loads((run / "final.json").read_text())
+    assert final["num_timesteps"] == 256
+    meta = json.loads((run / "run.json").read_text())
+    assert meta["argv"][1] == "train" and meta["version"].startswith("vo-adapt ")
+    assert meta["git_commit"] is None or len(meta["git_commit"]) == 40
+    resolved = load_train_config_from_run(run)
+    assert resolved.n_envs == 2 and resolved.ppo.n_steps == 64 and resolved.vec_env == "subproc"
+    model, env_json = load_run(run)
+    assert model.num_timesteps == 256 and model.n_envs == 2
+    assert env_json["obs_dim"] == 135 and env_json["priv_dim"] == 34
+    enc = json.loads((run / "encoder" / "encoder.json").read_text())
+    assert enc["encoder_id"] == env_json["encoder_id"]
+    split = json.loads((run / "split.json").read_text())
+    assert [s["key"] for s in split] == ["Fixture/Data_easy/P000", "Fixture/Data_easy/P001"]
+    # an existing run directory is refused without --resume
+    again = _run_cli(["train", "--data", fixture_store, "--config", str(cfg_path), "--section", "tiny",
+                      "--out", str(run), "--encoder", encoder_dir, "--quiet"], timeout=200)
+    assert again.returncode == 2 and "--resume" in again.stderr and "Traceback" not in again.stderr
+
+
+def load_train_config_from_run(run: Path) -> TrainConfig:
+    from vo_data.config import load_config
+
+    return load_config(TrainConfig, yaml.safe_load((run / "config.yaml").read_text()), "config.yaml")
+
+
+@pytest.mark.slow
+def test_resume_after_sigkill_continues_the_step_count(fixture_store, encoder_dir, tmp_path):
+    cfg_path = _tiny_config(tmp_path, checkpoint_every=256, vec_env="dummy")
+    run = tmp_path / "runs" / "killed"
+    args = ["train", "--data", fixture_store, "--config", str(cfg_path), "--section", "tiny",
+            "--out", str(run), "--total-steps", "3072", "--encoder", encoder_dir, "--quiet"]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(VO_RL + args, cwd=REPO, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 300
+        while time.time() < deadline and proc.poll() is None:
+            ck = latest_checkpoint(run) if (run / "checkpoints").is_dir() else None
+            if ck is not None and int(ck.name.split("_")[1]) >= 512:
+                break
+            time.sleep(0.2)
+        assert proc.poll() is None, proc.stderr.read()[-3000:]
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert not (run / "model.zip").exists() and not (run / "final.json").exists()
+    killed_at = int(latest_checkpoint(run).name.split("_")[1])
+    assert 512 <= killed_at < 3072
+    resumed = _run_cli(args + ["--resume"], timeout=400)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    meta = json.loads((run / "run.json").read_text())
+    assert [r["num_timesteps"] for r in meta["resumes"]] == [killed_at]
+    model, _ = load_run(run)
+    assert model.num_timesteps == 3072
+    assert model._current_progress_remaining == pytest.approx(0.0, abs=0.05)  # lr schedule ran to its end
+    steps = sorted(int(p.name.split("_")[1]) for p in (run / "checkpoints").glob("ckpt_*_steps.zip"))
+    assert steps[-1] > killed_at and all(s % 128 == 0 for s in steps)
+    # a finished run resumed again does nothing
+    third = _run_cli(args + ["--resume"], timeout=200)
+    assert third.returncode == 0 and load_run(run)[0].num_timesteps == 3072
+
+
+def _mean_rewards(policy, refs, env_cfg, enc_dir, enc_id, steps=400, seed=123):
+    """Mean step reward of ``policy(obs, rng)`` over a fixed seeded stream, overall and per regime."""
+    from vo_rl.rl.env import FrontendEnv
+
+    env = FrontendEnv(refs, env_cfg, seed=0, encoder_dir=enc_dir, encoder_id=enc_id)
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    rewards, per, patches = [], {}, {}
+    for _ in range(steps):
+        obs, r, _, trunc, info = env.step(policy(obs, rng))
+        rewards.append(r)
+        per.setdefault(info["regime"], []).append(r)
+        patches.setdefault(info["regime"], []).append(info["patch_size"])
+        if trunc:
+            obs, _ = env.reset()
+    return (float(np.mean(rewards)), {k: float(np.mean(v)) for k, v in per.items()},
+            {k: float(np.mean(v)) for k, v in patches.items()})
+
+
+@pytest.mark.slow
+def test_short_training_beats_uniformly_random_actions(tmp_path, encoder_dir):
+    """Fixture data where the best parameters depend on the regime.
+
+    The regime streams are made with a long exposure (100 ms at 10 Hz) and strong noise
+    (sigma 0.2), and the budget is tight (s = 3, 10 ms): on nominal and blurred frames small KLT
+    patches (11 px) at a low FAST threshold score best (~1.9 per step), on noisy frames only
+    large patches (>= 31 px) keep tracks (patch 11: -0.96, patch 41: -0.37), measured with fixed
+    parameters over all frames. Uniformly random actions score about -0.73; 12288-transition
+    runs (Table III networks, seeds 0-2) beat them by 1.09-1.27 overall and by at least 0.82 in
+    every regime (measured); we assert 0.6 overall and 0.4 per regime. At this budget the policy
+    settles on large patches everywhere (a safe static choice) rather than switching per regime.
+    """
+    import torch
+
+    from conftest import make_fixture_store
+    from vo_rl.encoder.embed import embed_store
+    from vo_rl.encoder.model import read_encoder_meta
+    from vo_rl.rl.policy import DeterministicActor
+    from vo_rl.streams.splits import resolve_split
+    from vo_rl.rl.train import train
+
+    store = make_fixture_store(tmp_path / "data", exposure_ms=100.0, noise_sigma=0.2)
+    embed_store(store, encoder_dir, show_progress=False)
+    enc_id = read_encoder_meta(encoder_dir)["encoder_id"]
+    cfg = load_train_config(CONFIG, overrides={
+        "seed": 0, "total_steps": 12288, "n_envs": 2, "vec_env": "dummy", "encoder": encoder_dir,
+        "checkpoint_every": 10**9, "env": {"reward": {"s": 3.0, "budget_ms": 10.0}},
+        "ppo": {"n_steps": 256, "batch_size": 128, "lr_start": 1e-3, "lr_end": 1e-4,
+                "ent_coef": 0.0}})
+    t0 = time.perf_counter()
+    run = train([store], cfg, tmp_path / "run", progress=False)
+    train_s = time.perf_counter() - t0
+    model, _ = load_run(run)
+    actor = DeterministicActor(model.policy)
+    refs = resolve_split([store], cfg.splits, "train")
+
+    def trained(obs, rng):
+        with torch.no_grad():
+            return actor(torch.as_tensor(obs["obs"])[None]).numpy()[0]
+
+    def uniform(obs, rng):
+        return rng.uniform(-1.0, 1.0, 3).astype(np.float32)
+
+    mine, mine_per, patches = _mean_rewards(trained, refs, cfg.env, encoder_dir, enc_id)
+    rand, rand_per, _ = _mean_rewards(uniform, refs, cfg.env, encoder_dir, enc_id)
+    print(f"trained {mine:.3f} vs uniform {rand:.3f} (margin {mine - rand:.3f}) per regime "
+          f"{ {k: round(mine_per[k] - rand_per[k], 3) for k in mine_per} }, patch sizes {patches}, "
+          f"training {train_s:.0f} s")
+    assert mine - rand >= 0.6
+    assert set(mine_per) == set(rand_per) == {"nominal", "blur", "blur_noise"}
+    for regime in mine_per:
+        assert mine_per[regime] - rand_per[regime] >= 0.4, regime

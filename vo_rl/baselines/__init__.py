@@ -1,0 +1,1 @@
+"""Static baselines: frontend presets (OpenVINS defaults and per-dataset settings) and PSO."""

@@ -1,0 +1,309 @@
+"""PSO: the best single static parameter set for a whole run, optimised on the training split.
+
+The paper ("Baselines") compares the image-conditioned policy with static parameter selection:
+*PSO* optimises one (FAST threshold, patch size, RANSAC threshold) over the same reward as the RL
+policy on the training split, and the *OpenVINS* presets are the values OpenVINS ships.
+
+PSO library: nevergrad's ``ConfiguredPSO`` (Meta, maintained, an SPSO-2011 style PSO). It has an
+ask/tell interface, so the evaluations of one swarm generation run in our own process pool, and
+it draws every random number from the parametrization's seeded ``RandomState`` (same seed, same
+swarm). pyswarms has had no release since 2021; pymoo's PSO drives its own evaluation loop.
+
+The swarm moves in the action space [-1, 1]^3; an action becomes frontend parameters only through
+:func:`vo_rl.scoring.params.params_from_action` (the one mapping, shared with the env and the export),
+so the PSO result is a grid point of the paper's Table I. Because the grid is finite, many actions
+map to the same parameters: :func:`maximize_pso` memoises evaluations by a key (the grid indices
+for the reward objective), so a repeated grid point costs no second frontend run.
+
+The static presets it is compared with live in :mod:`vo_rl.baselines.presets`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import multiprocessing as mp
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Hashable, Sequence
+
+import nevergrad as ng
+import numpy as np
+import yaml
+
+from vo_data import atomic
+from vo_data.config import check_range, config_to_dict
+from vo_data.errors import UserError
+from vo_rl import __version__
+from vo_rl.frontend.config import FrontendParams
+from vo_rl.rl.rollout import StaticController, mean_reward, play
+from vo_rl.rl.train import load_train_config
+from vo_rl.scoring.params import index_from_action, params_from_action
+from vo_rl.streams.splits import resolve_split
+
+# --------------------------------------------------------------------------------------------
+# PSO over [-1, 1]^3
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class PSOConfig:
+    """Particle swarm settings.
+
+    Attributes:
+        budget: objective evaluations the swarm may ask for (memoised repeats included).
+        particles: swarm size; one generation is ``particles`` evaluations run in parallel.
+        seed: seeds the swarm (initial positions, speeds, and the random factors of every move).
+        workers: processes evaluating a generation in parallel (1: in this process).
+        omega, phip, phig: inertia and cognitive/social factors (nevergrad's SPSO-2011 defaults).
+    """
+
+    budget: int = 120
+    particles: int = 12
+    seed: int = 0
+    workers: int = 2
+    omega: float = 0.5 / math.log(2.0)
+    phip: float = 0.5 + math.log(2.0)
+    phig: float = 0.5 + math.log(2.0)
+
+    def __post_init__(self) -> None:
+        check_range("particles", self.particles, 2, 10_000)
+        check_range("budget", self.budget, self.particles, 10_000_000)
+        check_range("workers", self.workers, 1, 1024)
+        check_range("seed", self.seed, 0, 2**32 - 1)
+        for name in ("omega", "phip", "phig"):
+            check_range(name, getattr(self, name), 0.0, 10.0)
+
+
+@dataclass(frozen=True)
+class PSOResult:
+    """Outcome of :func:`maximize_pso`.
+
+    Attributes:
+        best_action: (3,) float64 in [-1, 1], the best evaluated action.
+        best_reward: its objective value.
+        initial_best_reward, initial_mean_reward: best and mean over the initial swarm
+            (the first ``particles`` evaluations).
+        actions: (n, 3) every evaluated action in ask order.
+        rewards: (n,) their objective values.
+        n_unique: distinct memoisation keys evaluated (frontend runs actually done).
+    """
+
+    best_action: np.ndarray
+    best_reward: float
+    initial_best_reward: float
+    initial_mean_reward: float
+    actions: np.ndarray = field(repr=False)
+    rewards: np.ndarray = field(repr=False)
+    n_unique: int = 0
+
+
+def _call(objective: Callable[[np.ndarray], float], action: np.ndarray) -> float:
+    return float(objective(action))
+
+
+def maximize_pso(objective: Callable[[np.ndarray], float], cfg: PSOConfig, *,
+                 key: Callable[[np.ndarray], Hashable] | None = None,
+                 progress: Callable[[int, int, float], None] | None = None) -> PSOResult:
+    """Maximise ``objective`` over [-1, 1]^3 with nevergrad's PSO, a generation at a time.
+
+    Args:
+        objective: action (3,) float64 -> value (higher is better). With ``cfg.workers > 1`` it
+            must pickle (a module-level function or a dataclass instance) and is called in
+            spawned processes.
+        cfg: swarm settings.
+        key: memoisation key of an action (e.g. its grid indices); equal keys are evaluated once.
+        progress: called after each generation with (evaluations done, budget, best so far).
+
+    Returns:
+        The best action seen (the objective is deterministic, so the best evaluation is exact).
+    """
+    # Initial swarm uniform over the box (full-range sampling), initial speeds ~ N(0, 1/3) per axis,
+    # moves clipped to the box (so the grid's extreme values stay reachable).
+    param = ng.p.Array(shape=(3,)).set_mutation(sigma=1.0 / 3.0).set_bounds(
+        -1.0, 1.0, method="clipping", full_range_sampling=True)
+    param.random_state = np.random.RandomState(cfg.seed)
+    optimizer = ng.optimizers.ConfiguredPSO(popsize=cfg.particles, omega=cfg.omega, phip=cfg.phip,
+                                            phig=cfg.phig)(parametrization=param, budget=cfg.budget,
+                                                           num_workers=cfg.particles)
+    key = key or (lambda a: tuple(np.asarray(a, dtype=np.float64).tolist()))
+    cache: dict[Hashable, float] = {}
+    actions: list[np.ndarray] = []
+    rewards: list[float] = []
+    pool = None
+    if cfg.workers > 1:
+        pool = ProcessPoolExecutor(max_workers=cfg.workers, mp_context=mp.get_context("spawn"))
+    try:
+        while len(actions) < cfg.budget:
+            n = min(cfg.particles, cfg.budget - len(actions))
+            cands = [optimizer.ask() for _ in range(n)]
+            acts = [np.clip(np.asarray(c.value, dtype=np.float64), -1.0, 1.0) for c in cands]
+            keys = [key(a) for a in acts]
+            todo: dict[Hashable, np.ndarray] = {}
+            for k, a in zip(keys, acts):
+                if k not in cache and k not in todo:
+                    todo[k] = a
+            if pool is None:
+                values = [_call(objective, a) for a in todo.values()]
+            else:
+                values = list(pool.map(_call, [objective] * len(todo), list(todo.values())))
+            for k, v in zip(todo, values):
+                if not math.isfinite(v):
+                    raise ValueError(f"objective returned {v} at action {todo[k].tolist()}")
+                cache[k] = v
+            for c, a, k in zip(cands, acts, keys):
+                optimizer.tell(c, -cache[k])  # nevergrad minimises
+                actions.append(a)
+                rewards.append(cache[k])
+            if progress is not None:
+                progress(len(actions), cfg.budget, max(rewards))
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    r = np.asarray(rewards)
+    best = int(np.argmax(r))  # first of ties: deterministic
+    init = r[: cfg.particles]
+    return PSOResult(best_action=actions[best], best_reward=float(r[best]),
+                     initial_best_reward=float(init.max()), initial_mean_reward=float(init.mean()),
+                     actions=np.stack(actions), rewards=r, n_unique=len(cache))
+
+
+# --------------------------------------------------------------------------------------------
+# Static presets
+# --------------------------------------------------------------------------------------------
+
+
+# --------------------------------------------------------------------------------------------
+# PSO over the training split's reward
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class TrainingReward:
+    """The PSO objective: mean reward of one static action over the training split.
+
+    Every evaluation plays the same frames with the same seeded regime schedule
+    (:func:`vo_rl.rl.rollout.play`, the env's loop), so two actions are compared on equal terms.
+    Picklable (plain data), so evaluations run in spawned processes.
+
+    Attributes:
+        refs: the training split's trajectories.
+        env_cfg: ``EnvConfig`` (its ``reward.s`` is the constraint multiplier optimised for).
+        seed: regime-schedule seed.
+    """
+
+    refs: tuple[Any, ...]
+    env_cfg: Any
+    seed: int = 0
+
+    def __call__(self, action: np.ndarray) -> float:
+        _single_thread()
+        params = params_from_action(np.asarray(action, dtype=np.float64))
+        return mean_reward(play(self.refs, self.env_cfg, self.seed, StaticController(params)))
+
+
+def _single_thread() -> None:
+    try:
+        import cv2
+
+        cv2.setNumThreads(1)  # one evaluation per core
+    except ImportError:  # pragma: no cover
+        pass
+
+
+def grid_key(action: np.ndarray) -> tuple[int, int, int]:
+    """Memoisation key of an action: its grid indices (equal indices, equal parameters)."""
+    return index_from_action(action)
+
+
+def optimise_static(stores: Sequence[str], config: str, section: str, split: str, s: float | None,
+                    pso: PSOConfig, out: str | Path, *, progress: bool = True) -> dict[str, Any]:
+    """``vo-rl pso``: PSO of one static parameter set on ``split``; writes the result YAML.
+
+    A rerun whose ``out`` already answers the same request (data, split, s, budget, swarm, seed,
+    env settings) returns that result without optimising again.
+
+    Args:
+        stores: stores holding the split.
+        config, section: train.yaml and section (splits, env: reward, runtime model, schedule).
+        split: "train" (the paper) or "test".
+        s: constraint multiplier (None: the config's ``env.reward.s``).
+        pso: swarm settings (``pso.seed`` also seeds the regime schedule).
+        out: result YAML path.
+
+    Returns:
+        The mapping written to ``out``.
+    """
+
+
+    out = Path(out)
+    if out.suffix not in (".yaml", ".yml"):
+        raise UserError(f"--out {out}: expected a .yaml path")
+    tc = load_train_config(config, section)
+    env_cfg = tc.env
+    if s is not None:
+        env_cfg = dataclasses.replace(env_cfg, reward=dataclasses.replace(env_cfg.reward, s=float(s)))
+    stores = [x if "://" in x else str(Path(x).resolve()) for x in stores]
+    refs = resolve_split(stores, tc.splits, split, env_cfg.loader.schedule.regimes)
+    request = {"s": float(env_cfg.reward.s), "budget": pso.budget, "particles": pso.particles,
+               "seed": pso.seed, "data": list(stores), "split": split,
+               "trajectories": [r.name for r in refs], "env": config_to_dict(env_cfg)}
+    if out.is_file():  # an identical request was answered already: idempotent rerun, no work
+        done = yaml.safe_load(out.read_text()) or {}
+        if isinstance(done, dict) and all(done.get(k) == v for k, v in request.items()):
+            return done
+    objective = TrainingReward(tuple(refs), env_cfg, pso.seed)
+    cb = None
+    bar = None
+    if progress:
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        bar = Progress(TextColumn("pso"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                       TextColumn("best {task.fields[best]:.4f}"), TimeElapsedColumn(), transient=True)
+        task = bar.add_task("pso", total=pso.budget, best=float("nan"))
+        cb = lambda done, total, best: bar.update(task, completed=done, best=best)  # noqa: E731
+    try:
+        if bar is not None:
+            bar.start()
+        res = maximize_pso(objective, pso, key=grid_key, progress=cb)
+    finally:
+        if bar is not None:
+            bar.stop()
+    p = params_from_action(res.best_action)
+    result = {
+        "method": "PSO",
+        "params": {"fast_threshold": p.fast_threshold, "patch_size": p.patch_size,
+                   "ransac_px": p.ransac_px},
+        "action": [float(v) for v in res.best_action],
+        "reward": res.best_reward,
+        "initial_swarm": {"best_reward": res.initial_best_reward, "mean_reward": res.initial_mean_reward},
+        **request, "workers": pso.workers, "evaluations_unique": res.n_unique,
+        "n_frames": int(sum(r.n_frames for r in refs)), "config": f"{config}:{section}",
+        "optimizer": f"nevergrad {ng.__version__} ConfiguredPSO(omega={pso.omega:.4f}, "
+                     f"phip={pso.phip:.4f}, phig={pso.phig:.4f})",
+        "producer": f"vo-adapt {__version__}",
+    }
+    atomic.write_yaml(out, result)
+    return result
+
+
+def load_pso_result(path: str | Path) -> dict[str, Any]:
+    """A ``vo-rl pso`` result YAML, with ``frontend_params`` (``FrontendParams``) added."""
+
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: file not found; expected a result of `vo-rl pso`")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise UserError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("params"), dict) or "s" not in data:
+        raise UserError(f"{path}: no params/s; expected a result of `vo-rl pso`")
+    pr = data["params"]
+    try:
+        params = FrontendParams(fast_threshold=pr["fast_threshold"], patch_size=pr["patch_size"],
+                                ransac_px=pr["ransac_px"])
+    except KeyError as e:
+        raise UserError(f"{path}: params has no {e}; expected fast_threshold, patch_size, ransac_px") from None
+    except UserError as e:
+        raise UserError(f"{path}: params: {e}") from None
+    return dict(data, frontend_params=params)
