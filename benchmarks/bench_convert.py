@@ -306,7 +306,7 @@ def main() -> None:
     print(f"  convert --workers 2, cold       {fps(t_two_cold):8.1f}   ({t_two_cold:.2f} s incl. cluster start)")
     print(f"  two-worker store byte-identical to one-worker store: {same}")
 
-    from vo_data.inspect import store_summary
+    from vo_data.report import store_summary
 
     s = store_summary(str(out / "one.zarr"))
     per: dict[str, list[int]] = {}

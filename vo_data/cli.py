@@ -56,7 +56,7 @@ def info(
     """Summarise a store: trajectories, frames, rate, sizes, bytes on disk, compression, completeness."""
     import json
 
-    from vo_data.inspect import print_summary, store_summary
+    from vo_data.report import print_summary, store_summary
 
     summary = store_summary(store)
     if as_json:
@@ -73,7 +73,7 @@ def validate(
 
     Prints one line per fault and exits 1 when there is any (2 when STORE is not a store).
     """
-    from vo_data.inspect import validate_store
+    from vo_data.report import validate_store
 
     faults = validate_store(store)
     for f in faults:

@@ -239,9 +239,3 @@ def write_tables(out_dir: str | Path, runs: Sequence[RunSummary], rows: Sequence
     atomic.write_text(paths["table.csv"], csv_text(rows, "mean"))
     atomic.write_text(paths["table.md"], markdown_text(rows, best, note))
     return paths
-
-
-def read_csv_rows(path: str | Path) -> list[dict[str, str]]:
-    """table.csv back as dicts of strings (for tests and later analysis)."""
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))

@@ -404,12 +404,6 @@ class RansacResult:
     best_iter: int
 
 
-def ransac_iterations_bound(confidence: float, inlier_ratio: float, max_iters: int = 1000) -> int:
-    """Closed-form N = round(log(1 - conf) / log(1 - w**7)), capped at max_iters (OpenCV's rule)."""
-    return int(_update_num_iters(float(confidence), 1.0 - float(inlier_ratio), MODEL_POINTS,
-                                 int(max_iters)))
-
-
 def ransac_fundamental(pts1: np.ndarray, pts2: np.ndarray, threshold: float,
                        confidence: float = 0.999, max_iters: int = 1000,
                        seed: int = -1) -> RansacResult:
