@@ -13,15 +13,24 @@ Conventions (used everywhere in vo-adapt):
 
 from __future__ import annotations
 
+import enum
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-# TartanAir flow-mask codes (uint8 in the store).
-FLOW_VALID = 0
-FLOW_CROSS_OCCLUDED = 1
-FLOW_OCCLUDED = 10
-FLOW_OUT_OF_VIEW = 100
-FLOW_OVER_THRESHOLD = 200
+
+class FlowMask(enum.IntEnum):
+    """TartanAir flow-mask codes, the one definition (uint8 ``flow_mask`` in raw PNGs and stores).
+
+    Only ``VALID`` pixels carry usable flow; every other code excludes the pixel.
+    """
+
+    VALID = 0            #: flow valid
+    CROSS_OCCLUDED = 1   #: TartanAir's cross-occlusion flag
+    OCCLUDED = 10        #: in view of the next frame but hidden there
+    OUT_OF_VIEW = 100    #: behind the camera or outside the next image
+    OVER_THRESHOLD = 200  #: valid geometry, but the flow exceeds what a uint16 flow PNG can hold
+
 
 # P maps OpenCV camera coordinates to NED body coordinates:
 # camera x (right) -> body y, camera y (down) -> body z, camera z (forward) -> body x.
@@ -174,15 +183,15 @@ def rigid_flow(
     u, v = pixel_grid(h, w)
     flow = np.stack([uv1[..., 0] - u, uv1[..., 1] - v], axis=-1)
     inside = in_image(uv1, w, h) & (z1 > 0) & np.isfinite(depth0_m)
-    mask = np.full((h, w), FLOW_OUT_OF_VIEW, dtype=np.uint8)
-    mask[inside] = FLOW_VALID
+    mask = np.full((h, w), FlowMask.OUT_OF_VIEW, dtype=np.uint8)
+    mask[inside] = FlowMask.VALID
     if depth1_m is not None:
         ui = np.clip(np.rint(uv1[..., 0][inside]), 0, w - 1).astype(np.intp)
         vi = np.clip(np.rint(uv1[..., 1][inside]), 0, h - 1).astype(np.intp)
         seen = depth1_m[vi, ui].astype(np.float64)
         occluded = z1[inside] > seen * (1.0 + occlusion_rel_tol)
         m = mask[inside]
-        m[occluded] = FLOW_OCCLUDED
+        m[occluded] = FlowMask.OCCLUDED
         mask[inside] = m
     flow = np.where(np.isfinite(flow), flow, 0.0).astype(np.float32)
     return flow, mask

@@ -272,7 +272,7 @@ def frame_flow(depth0_m: np.ndarray, valid0: np.ndarray, T_world_c0: np.ndarray,
     """
     flow, mask = rigid_flow_fast(depth0_m, K, geometry.relative_pose(T_world_c0, T_world_c1),
                                  depth1_m, occlusion_rel_tol)
-    mask[~valid0 & (mask == geometry.FLOW_VALID)] = geometry.FLOW_OCCLUDED
+    mask[~valid0 & (mask == geometry.FlowMask.VALID)] = geometry.FlowMask.OCCLUDED
     return flow, mask
 
 

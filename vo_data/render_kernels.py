@@ -22,6 +22,12 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from vo_data.geometry import FlowMask
+
+# numba freezes module-level ints into the kernels as constants
+_VALID = int(FlowMask.VALID)
+_OUT_OF_VIEW = int(FlowMask.OUT_OF_VIEW)
+
 #: Status codes of :func:`warp_points` (per candidate).
 OK, NO_DEPTH, OUT_OF_VIEW, OCCLUDED = 0, 1, 2, 3
 
@@ -420,7 +426,7 @@ def rigid_flow(depth0, h, w, fx, fy, cx, cy, R, t, depth1, has_depth1, rel_tol, 
             vi = min(max(np.rint(v1), 0.0), h - 1.0)
             land[u] = np.int64(vi * w + ui) if inside else -1
             z1s[u] = z1
-            codes[u] = 0 if inside else 100
+            codes[u] = _VALID if inside else _OUT_OF_VIEW
         if has_depth1:
             for u in range(w):
                 k = land[u]

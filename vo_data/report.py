@@ -14,16 +14,12 @@ import zarr
 
 from vo_data import store
 from vo_data.geometry import (
-    FLOW_CROSS_OCCLUDED,
-    FLOW_OCCLUDED,
-    FLOW_OUT_OF_VIEW,
-    FLOW_OVER_THRESHOLD,
-    FLOW_VALID,
+    FlowMask,
     intrinsics_from_values,
     intrinsics_matrix,
 )
 
-MASK_CODES = (FLOW_VALID, FLOW_CROSS_OCCLUDED, FLOW_OCCLUDED, FLOW_OUT_OF_VIEW, FLOW_OVER_THRESHOLD)
+MASK_CODES = tuple(int(c) for c in FlowMask)
 ROTATION_TOL = 1e-6
 
 

@@ -40,7 +40,7 @@ import cv2
 import numpy as np
 
 from vo_data.errors import UserError
-from vo_data.geometry import pose_from_xyz_quat, xyz_quat_from_pose
+from vo_data.geometry import FlowMask, pose_from_xyz_quat, xyz_quat_from_pose
 
 DEFAULT_CAMERA = "lcam_front"
 FLOW_OFFSET = 32768.0
@@ -49,8 +49,6 @@ QUAT_NORM_TOL = 1e-3
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 PNG_IEND = b"IEND\xaeB`\x82"
 PNG_COMPRESSION = 3
-# Mask codes written for the npz format's boolean masks (same as vo_data.geometry's).
-_MASK_VALID, _MASK_OCCLUDED, _MASK_OUT_OF_VIEW = 0, 10, 100
 
 
 # ----------------------------------------------------------------------------- file names
@@ -473,8 +471,8 @@ def write_flow_png(path: Path, flow_px: np.ndarray, flow_mask: np.ndarray) -> No
 def write_flow_npz(path: Path, flow_px: np.ndarray, flow_mask: np.ndarray) -> None:
     """Write flow in the newer npz format (masks become booleans: code 1 reads back as 10)."""
     flow = np.asarray(flow_px, dtype=np.float32).transpose(2, 0, 1)[None]
-    fov = np.asarray(flow_mask) != _MASK_OUT_OF_VIEW
-    covisible = np.asarray(flow_mask) == _MASK_VALID
+    fov = np.asarray(flow_mask) != FlowMask.OUT_OF_VIEW
+    covisible = np.asarray(flow_mask) == FlowMask.VALID
     with open(path, "wb") as f:
         np.savez(f, flow_fwd=flow, fov_mask_fwd=fov[None], covisible_mask_fwd=covisible[None])
 
@@ -507,9 +505,9 @@ def _read_flow_npz(path: Path) -> tuple[np.ndarray, np.ndarray]:
         return m.reshape(h, w).astype(bool)
 
     fov, covisible = bool_mask("fov_mask_fwd"), bool_mask("covisible_mask_fwd")
-    mask = np.full((h, w), _MASK_VALID, dtype=np.uint8)
-    mask[~covisible] = _MASK_OCCLUDED
-    mask[~fov] = _MASK_OUT_OF_VIEW
+    mask = np.full((h, w), FlowMask.VALID, dtype=np.uint8)
+    mask[~covisible] = FlowMask.OCCLUDED
+    mask[~fov] = FlowMask.OUT_OF_VIEW
     return flow, mask
 
 

@@ -68,7 +68,7 @@ def test_rigid_flow_pure_translation_sideways_on_plane():
     np.testing.assert_allclose(flow[..., 0][inside], -K[0, 0] * b / d, atol=1e-5)
     np.testing.assert_allclose(flow[..., 1], 0, atol=1e-6)
     # the columns whose target leaves the image on the left are out of view
-    assert (mask[:, :2] == g.FLOW_OUT_OF_VIEW).all() and inside[:, 3:].all()
+    assert (mask[:, :2] == g.FlowMask.OUT_OF_VIEW).all() and inside[:, 3:].all()
 
 
 def test_rigid_flow_occlusion_against_next_depth():
@@ -77,7 +77,7 @@ def test_rigid_flow_occlusion_against_next_depth():
     depth1 = depth0.copy()
     depth1[4:8, 4:8] = 1.0  # something appeared in front in frame 1
     _, mask = g.rigid_flow(depth0, K, np.eye(4), depth1_m=depth1)
-    assert (mask[4:8, 4:8] == g.FLOW_OCCLUDED).all()
+    assert (mask[4:8, 4:8] == g.FlowMask.OCCLUDED).all()
     assert (mask[:4] == 0).all()
 
 

@@ -9,7 +9,6 @@ import os
 import shutil
 import subprocess
 import sys
-
 from pathlib import Path
 
 import cv2
@@ -18,8 +17,7 @@ import pytest
 
 from vo_data import tartanair as ta
 from vo_data.errors import UserError
-from vo_data.geometry import (FLOW_OCCLUDED, FLOW_OUT_OF_VIEW, FLOW_VALID, ned_body_to_opencv,
-                              project, unproject)
+from vo_data.geometry import FlowMask, ned_body_to_opencv, project, unproject
 from vo_data.synth import fixture
 from vo_data.synth.fixture import BOX_CLEARANCE_M
 from vo_data.synth.writer import SynthConfig, write_synth
@@ -261,14 +259,14 @@ def test_stored_flow_equals_reprojection_from_depth_and_pose(raw_root):
         u1 = K[0, 0] * X1[..., 0] / X1[..., 2] + K[0, 2]
         v1 = K[1, 1] * X1[..., 1] / X1[..., 2] + K[1, 2]
         in_view = (X1[..., 2] > 0) & (u1 >= -0.5) & (u1 < 63.5) & (v1 >= -0.5) & (v1 < 63.5)
-        np.testing.assert_array_equal(mask == FLOW_OUT_OF_VIEW, ~in_view)
-        valid = mask == FLOW_VALID
+        np.testing.assert_array_equal(mask == FlowMask.OUT_OF_VIEW, ~in_view)
+        valid = mask == FlowMask.VALID
         assert np.abs(flow[..., 0] - (u1 - u))[valid].max() <= 1 / 128 + 1e-4
         assert np.abs(flow[..., 1] - (v1 - v))[valid].max() <= 1 / 128 + 1e-4
         # the stored occlusion codes are the ones tested against frame 1's depth below
         np.testing.assert_array_equal(mask, f.flow(T[i], T[i + 1], d0, d1)[1])
         n_valid += valid.sum()
-        n_occ += (mask == FLOW_OCCLUDED).sum()
+        n_occ += (mask == FlowMask.OCCLUDED).sum()
     assert n_valid > 1000 and n_occ > 0
 
 
@@ -290,7 +288,7 @@ def test_occlusion_codes_agree_with_independent_visibility():
         _, mask = f.flow(T0, T1, d0, d1)
         Xw = (unproject(d0, K) @ T0[:3, :3].T + T0[:3, 3]).reshape(-1, 3)
         uv1, z1 = project((Xw - T1[:3, 3]) @ T1[:3, :3], K)
-        sel = mask.ravel() != FLOW_OUT_OF_VIEW
+        sel = mask.ravel() != FlowMask.OUT_OF_VIEW
         seg = np.linalg.norm(Xw[sel] - T1[:3, 3], axis=1)
         dist, ok = _sphere_trace(f.scene, T1[:3, 3], Xw[sel] - T1[:3, 3], t_max=seg * 0.97)
         hidden = ok & (dist < seg * 0.97 - 1e-9)
@@ -301,7 +299,7 @@ def test_occlusion_codes_agree_with_independent_visibility():
         lo = cv2.erode(d1, np.ones((3, 3), np.uint8))
         hi = cv2.dilate(d1, np.ones((3, 3), np.uint8))
         judged = ok & ((hi / lo)[vi, ui] < 1.05)
-        stored_occ = mask.ravel()[sel] == FLOW_OCCLUDED
+        stored_occ = mask.ravel()[sel] == FlowMask.OCCLUDED
         agree += (stored_occ == hidden)[judged].sum()
         total += judged.sum()
         n_hidden += hidden[judged].sum()

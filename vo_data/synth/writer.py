@@ -32,7 +32,7 @@ from vo_data import atomic
 from vo_data import tartanair as ta
 from vo_data.config import check_range
 from vo_data.errors import UserError
-from vo_data.geometry import FLOW_OVER_THRESHOLD, FLOW_VALID
+from vo_data.geometry import FlowMask
 from vo_data.synth.fixture import SYNTH_VERSION, Fixture, fixture
 
 #: Hidden folder of OUT_ROOT holding the parameter records, ``<env>/<difficulty>/<traj>.json``.
@@ -105,7 +105,7 @@ def encodable_flow_mask(flow_px: np.ndarray, flow_mask: np.ndarray) -> np.ndarra
     """Mask codes with valid pixels whose flow a uint16 PNG cannot hold marked 200 (over threshold)."""
     out = flow_mask.copy()
     too_big = ((flow_px < FLOW_MIN_PX) | (flow_px > FLOW_MAX_PX)).any(axis=-1)
-    out[too_big & (flow_mask == FLOW_VALID)] = FLOW_OVER_THRESHOLD
+    out[too_big & (flow_mask == FlowMask.VALID)] = FlowMask.OVER_THRESHOLD
     return out
 
 

@@ -47,6 +47,7 @@ from gymnasium import spaces
 
 from vo_data.config import check_range
 from vo_data.errors import UserError
+from vo_data.geometry import FlowMask
 from vo_rl.encoder.model import EMBED_DIM, embed_gray, load_encoder
 from vo_rl.frontend import KLTFrontend
 from vo_rl.frontend.config import FrontendConfig
@@ -261,7 +262,7 @@ class FrontendEnv(gym.Env):
             results.append(self._frontend.update(f.gray, params))
             if f.flow_px is None:  # first frame of a sequence: nothing tracked, no flow needed
                 flows.append(np.zeros((f.ref.height, f.ref.width, 2), np.float32))
-                masks.append(np.full((f.ref.height, f.ref.width), 100, np.uint8))
+                masks.append(np.full((f.ref.height, f.ref.width), FlowMask.OUT_OF_VIEW, np.uint8))
             else:
                 flows.append(f.flow_px)
                 masks.append(f.flow_mask)

@@ -21,6 +21,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from vo_data.geometry import FlowMask
+
 #: EPE cap inside q (px), scale of q (px), reliable-track target, failure threshold.
 E_CAP_PX = 20.0
 E_SCALE_PX = 3.0
@@ -69,8 +71,9 @@ def sample_flow_bilinear(flow_px: np.ndarray, flow_mask: np.ndarray,
     ay = (yi - y0)[:, None]
     f00, f01 = flow_px[y0, x0].astype(np.float64), flow_px[y0, x0 + 1].astype(np.float64)
     f10, f11 = flow_px[y0 + 1, x0].astype(np.float64), flow_px[y0 + 1, x0 + 1].astype(np.float64)
-    ok = ((flow_mask[y0, x0] == 0) & (flow_mask[y0, x0 + 1] == 0)
-          & (flow_mask[y0 + 1, x0] == 0) & (flow_mask[y0 + 1, x0 + 1] == 0))
+    v = FlowMask.VALID
+    ok = ((flow_mask[y0, x0] == v) & (flow_mask[y0, x0 + 1] == v)
+          & (flow_mask[y0 + 1, x0] == v) & (flow_mask[y0 + 1, x0 + 1] == v))
     ok &= (np.isfinite(f00).all(1) & np.isfinite(f01).all(1)
            & np.isfinite(f10).all(1) & np.isfinite(f11).all(1))
     with np.errstate(invalid="ignore"):

@@ -10,6 +10,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from vo_data import atomic
+from vo_data.geometry import FlowMask
 from vo_rl.scoring import reward as rw
 from vo_rl.scoring import runtime_model
 from vo_rl.scoring.reward import RewardConfig
@@ -66,7 +67,7 @@ def frame_record(frame: int, update: Any, params: Any, gt_flow_px: np.ndarray | 
     if gt_flow_px is None:
         h, w = image_hw
         gt_flow_px = np.zeros((h, w, 2), np.float32)
-        gt_flow_mask = np.ones((h, w), np.uint8)  # nothing valid: no correspondences
+        gt_flow_mask = np.full((h, w), FlowMask.OUT_OF_VIEW, np.uint8)  # nothing valid
         pts, prev = pts[:0], prev[:0]
     m = rw.update_metrics(pts, prev, gt_flow_px, gt_flow_mask)
     tau_ms = runtime_model.step_runtime_ms(runtime_cfg, update.n_klt, params.patch_size,
