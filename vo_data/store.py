@@ -142,6 +142,26 @@ def _check_schema(root: zarr.Group, url: str) -> None:
                         f"({PRODUCER}); convert the raw data again with this version")
 
 
+def canonical_url(url: str | Path) -> str:
+    """A store location every process can open and two spellings of compare equal: local paths
+    absolute and resolved, URLs (``scheme://...``) as given."""
+    url = str(url)
+    return url if "://" in url else str(Path(url).resolve())
+
+
+def canonical_urls(urls: Iterable[str | Path], what: str = "--data") -> list[str]:
+    """:func:`canonical_url` of each store; UserError if one store is given twice."""
+    seen: dict[str, str] = {}
+    out = []
+    for u in urls:
+        c = canonical_url(u)
+        if c in seen:
+            raise UserError(f"{what} {u}: the same store as {seen[c]!r}; expected each store once")
+        seen[c] = str(u)
+        out.append(c)
+    return out
+
+
 def _local_path(url: str) -> Path | None:
     """The filesystem path of a local store (plain path or file:// URL), else None."""
     if url.startswith("file://"):

@@ -11,7 +11,6 @@ store's consolidated metadata; :meth:`StageReport.print_summary` is the CLI's cl
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from vo_data import store
@@ -75,9 +74,7 @@ def resolve_url(url: str, workers: int, scheduler: str | None) -> str:
     if url.startswith("memory://") and (workers > 1 or scheduler):
         raise UserError(f"{url}: a memory:// store lives in one process; expected --workers 1 "
                         "without --scheduler, or a path/URL every worker can reach")
-    if "://" not in url:
-        return str(Path(url).resolve())
-    return url
+    return store.canonical_url(url)
 
 
 def complete_group(url: str, key: str, mode: str = "r", what: str = "trajectory"):

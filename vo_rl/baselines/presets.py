@@ -15,17 +15,16 @@ whose nearest values are 1.959 and 2.008 px): they are what OpenVINS runs.
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from pathlib import Path
-from typing import Any
 
-import yaml
 
 from vo_data.errors import UserError
-from vo_rl.frontend.config import FrontendParams
+from vo_rl.frontend.config import FrontendParams, load_frontend_preset
 
 #: OpenVINS library defaults (TrackKLT: fast 20, 15x15 window, 2.0 px pixel RANSAC threshold).
-OPENVINS_DEFAULTS = {"fast_threshold": 20, "patch_size": 15, "ransac_px": 2.0}
+OPENVINS_DEFAULTS = dataclasses.asdict(FrontendParams())
 #: Where the dataset presets live in a checkout (``configs/frontend/NAME.yaml``).
 PRESET_DIR = Path(__file__).resolve().parents[2] / "configs" / "frontend"
 _EXPLICIT = re.compile(r"^\s*(\d+)\s*,\s*(\d+)\s*,\s*([0-9.eE+-]+)\s*$")
@@ -39,25 +38,6 @@ def preset_names(preset_dir: Path = PRESET_DIR) -> list[str]:
     return sorted(names)
 
 
-def _preset_from_mapping(data: Any, source: str) -> dict[str, Any]:
-    """fast/patch/ransac from a preset YAML mapping (keys at top level or under ``frontend:``)."""
-    if not isinstance(data, dict):
-        raise UserError(f"{source}: expected a mapping with fast_threshold; got {type(data).__name__}")
-    if "fast_threshold" not in data:  # configs/frontend presets: the knobs are under params:
-        for section in ("params", "frontend"):
-            if isinstance(data.get(section), dict) and "fast_threshold" in data[section]:
-                data = data[section]
-                break
-    if "fast_threshold" not in data:
-        raise UserError(f"{source}: no fast_threshold key; expected an OpenVINS preset "
-                        "(fast_threshold, optional patch_size, ransac_px)")
-    out = dict(OPENVINS_DEFAULTS)
-    for k in out:
-        if k in data:
-            out[k] = data[k]
-    return out
-
-
 def static_params(spec: str, preset_dir: Path = PRESET_DIR):
     """The frontend parameters of a static method spec (without the ``static:`` prefix).
 
@@ -68,7 +48,6 @@ def static_params(spec: str, preset_dir: Path = PRESET_DIR):
     Returns:
         ``FrontendParams`` with the preset's values (not snapped to the action grid).
     """
-
     m = _EXPLICIT.match(spec)
     if m:
         values = {"fast_threshold": int(m[1]), "patch_size": int(m[2]), "ransac_px": float(m[3])}
@@ -79,11 +58,7 @@ def static_params(spec: str, preset_dir: Path = PRESET_DIR):
         if not path.is_file():
             raise UserError(f"static:{spec}: no such preset; expected one of "
                             f"{preset_names(preset_dir)}, FAST,PATCH,RANSAC or a preset .yaml path")
-        try:
-            data = yaml.safe_load(path.read_text())
-        except yaml.YAMLError as e:
-            raise UserError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
-        values = _preset_from_mapping(data, str(path))
+        return load_frontend_preset(path, require_params=True)[1]
     try:
         return FrontendParams(fast_threshold=int(values["fast_threshold"]),
                               patch_size=int(values["patch_size"]),

@@ -30,10 +30,10 @@ from typing import Any, Callable, Hashable, Sequence
 
 import nevergrad as ng
 import numpy as np
-import yaml
 
 from vo_data import atomic
-from vo_data.config import check_range, config_to_dict
+from vo_data import store as vstore
+from vo_data.config import check_range, config_to_dict, read_yaml_mapping
 from vo_data.errors import UserError
 from vo_rl import __version__
 from vo_rl.frontend.config import FrontendParams
@@ -242,14 +242,14 @@ def optimise_static(stores: Sequence[str], config: str, section: str, split: str
     env_cfg = tc.env
     if s is not None:
         env_cfg = dataclasses.replace(env_cfg, reward=dataclasses.replace(env_cfg.reward, s=float(s)))
-    stores = [x if "://" in x else str(Path(x).resolve()) for x in stores]
+    stores = vstore.canonical_urls(stores)
     refs = resolve_split(stores, tc.splits, split, env_cfg.loader.schedule.regimes)
     request = {"s": float(env_cfg.reward.s), "budget": pso.budget, "particles": pso.particles,
                "seed": pso.seed, "data": list(stores), "split": split,
                "trajectories": [r.name for r in refs], "env": config_to_dict(env_cfg)}
     if out.is_file():  # an identical request was answered already: idempotent rerun, no work
-        done = yaml.safe_load(out.read_text()) or {}
-        if isinstance(done, dict) and all(done.get(k) == v for k, v in request.items()):
+        done = read_yaml_mapping(out)
+        if all(done.get(k) == v for k, v in request.items()):
             return done
     objective = TrainingReward(tuple(refs), env_cfg, pso.seed)
     cb = None
@@ -292,11 +292,8 @@ def load_pso_result(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise UserError(f"{path}: file not found; expected a result of `vo-rl pso`")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        raise UserError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
-    if not isinstance(data, dict) or not isinstance(data.get("params"), dict) or "s" not in data:
+    data = read_yaml_mapping(path)
+    if not isinstance(data.get("params"), dict) or "s" not in data:
         raise UserError(f"{path}: no params/s; expected a result of `vo-rl pso`")
     pr = data["params"]
     try:

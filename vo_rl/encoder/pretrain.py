@@ -39,6 +39,7 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.utils import set_random_seed
 
+from vo_data import store as vstore
 from vo_data.config import check_range, config_to_dict, load_config, read_yaml_mapping
 from vo_data.errors import UserError
 from vo_rl.encoder.model import EMBED_DIM, ImageEncoder, freeze, read_encoder_meta, save_encoder
@@ -217,7 +218,7 @@ def pretrain_encoder(stores: Sequence[str], cfg: PretrainConfig, out_dir: str | 
 
 
     out = Path(out_dir)
-    stores = [s if "://" in s else str(Path(s).resolve()) for s in stores]
+    stores = vstore.canonical_urls(stores)
     if (out / "encoder.json").is_file():
         done = read_encoder_meta(out)
         trained = done.get("training", {})

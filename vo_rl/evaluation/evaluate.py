@@ -45,10 +45,10 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import torch
-import yaml
 
 from vo_data import atomic
-from vo_data.config import check_range, config_to_dict, load_config
+from vo_data import store as vstore
+from vo_data.config import check_range, config_to_dict, load_config, read_yaml_mapping
 from vo_data.errors import UserError
 from vo_rl import __version__
 from vo_rl.baselines.presets import static_params
@@ -117,7 +117,7 @@ def parse_method(spec: str) -> MethodSpec:
         if not (path / "env.json").is_file() or not (path / "config.yaml").is_file():
             raise UserError(f"--policy {body}: not a run directory (no env.json/config.yaml); "
                             "expected a directory written by `vo-rl train`")
-        cfg = yaml.safe_load((path / "config.yaml").read_text()) or {}
+        cfg = read_yaml_mapping(path / "config.yaml")
         s = float(((cfg.get("env") or {}).get("reward") or {}).get("s", 1.0))
         name = label or cfg.get("name") or SEED_SUFFIX.sub("", path.resolve().name)
         return MethodSpec(name=name, run=path.resolve().name, kind="rl", source=spec, trained_s=s,
@@ -229,7 +229,7 @@ def load_settings(cfg: EvalConfig, methods: Sequence[MethodSpec]) -> tuple[Any, 
     for m in methods:
         if m.kind == "rl":
             path = Path(m.run_dir) / "config.yaml"
-            tc = load_config(TrainConfig, yaml.safe_load(path.read_text()), str(path))
+            tc = load_config(TrainConfig, read_yaml_mapping(path), str(path))
             return tc.splits, tc.env, str(path)
     tc = TrainConfig()
     return tc.splits, tc.env, "defaults"
@@ -338,7 +338,7 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True, warn: Callable[[str], No
     """Run every method at every (s, rate) and write records, tables and figures into ``cfg.out``."""
     methods = resolve_methods(cfg.policies)
     splits, env_cfg, settings_from = load_settings(cfg, methods)
-    stores = [s if "://" in s else str(Path(s).resolve()) for s in cfg.data]
+    stores = vstore.canonical_urls(cfg.data)
     refs = resolve_split(stores, splits, cfg.split, env_cfg.loader.schedule.regimes)
     by_rate = refs_by_rate(refs, cfg.rates_hz, cfg.data, cfg.split)
     out = Path(cfg.out)

@@ -15,7 +15,7 @@ import numbers
 from dataclasses import dataclass
 from pathlib import Path
 
-from vo_data.config import check_range, load_yaml_config
+from vo_data.config import check_range, load_yaml_config, read_yaml_mapping
 from vo_data.errors import UserError
 
 FAST_THRESHOLD_MAX = 209
@@ -141,7 +141,14 @@ class FrontendParams:
         check_range("ransac_px", self.ransac_px, 0.0)
 
 
-def load_frontend_preset(path: str | Path) -> tuple[FrontendConfig, FrontendParams]:
-    """Load a preset YAML (``frontend:`` and ``params:`` sections; missing ones: defaults)."""
+def load_frontend_preset(path: str | Path, require_params: bool = False) -> tuple[FrontendConfig, FrontendParams]:
+    """Load a preset YAML (``frontend:`` and ``params:`` sections; missing ones: defaults).
+
+    ``require_params``: refuse a file without a ``params:`` mapping (a static baseline's preset
+    must say which parameters it runs).
+    """
+    if require_params and not isinstance(read_yaml_mapping(path).get("params"), dict):
+        raise UserError(f"{path}: no params: section; expected a frontend preset with params: "
+                        "fast_threshold, patch_size, ransac_px (as configs/frontend/*.yaml)")
     return (load_yaml_config(FrontendConfig, path, "frontend"),
             load_yaml_config(FrontendParams, path, "params"))

@@ -48,13 +48,13 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import cv2
-import yaml
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.utils import LinearSchedule, set_random_seed
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
 from vo_data import atomic
+from vo_data import store as vstore
 from vo_data.config import check_choice, check_range, config_to_dict, load_config, read_yaml_mapping
 from vo_data.errors import UserError
 from vo_rl import __version__
@@ -303,7 +303,7 @@ def _prepare_run_dir(out: Path, cfg: TrainConfig, resume: bool, argv: Sequence[s
     if out.exists() and any(out.iterdir()) and not resume:
         raise UserError(f"{out}: run directory exists and is not empty; expected a new --out or --resume")
     if resume and (out / "config.yaml").is_file():
-        old = yaml.safe_load((out / "config.yaml").read_text())
+        old = read_yaml_mapping(out / "config.yaml")
         new = config_to_dict(cfg)
         changed = sorted(k for k in new if k not in RESUMABLE_CHANGES and old.get(k) != new.get(k))
         if changed:
@@ -341,7 +341,7 @@ def train(stores: Sequence[str], cfg: TrainConfig, out_dir: str | Path, *, resum
     enc_src = Path(cfg.encoder)
     encoder_id = read_encoder_meta(enc_src)["encoder_id"]
     cfg = dataclasses.replace(cfg, encoder=str(enc_src.resolve()))
-    stores = [s if "://" in s else str(Path(s).resolve()) for s in stores]
+    stores = vstore.canonical_urls(stores)
     refs = resolve_split(stores, cfg.splits, "train", cfg.env.loader.schedule.regimes)
     if _prepare_run_dir(out, cfg, resume, argv, stores):
         return out

@@ -81,11 +81,17 @@ def test_static_presets(tmp_path):
     p = static_params("30, 21, 1.5")
     assert (p.fast_threshold, p.patch_size, p.ransac_px) == (30, 21, 1.5)
     f = tmp_path / "mine.yaml"
-    f.write_text("fast_threshold: 50\nmin_px_dist: 15\n")
+    f.write_text("frontend:\n  min_px_dist: 15\nparams:\n  fast_threshold: 50\n")
     p = static_params(str(f))
-    assert (p.fast_threshold, p.patch_size, p.ransac_px) == (50, 15, 2.0)
-    f.write_text("frontend:\n  fast_threshold: 25\n  patch_size: 11\n")
+    assert (p.fast_threshold, p.patch_size, p.ransac_px) == (50, 15, 2.0)   # unset knobs: OpenVINS's
+    f.write_text("params:\n  fast_threshold: 25\n  patch_size: 11\n")
     assert static_params(str(f)).patch_size == 11
+    f.write_text("fast_threshold: 50\n")                   # flat keys are not a preset
+    with pytest.raises(UserError, match="no params: section"):
+        static_params(str(f))
+    f.write_text("params:\n  fast_threshold: 25\n  patch_szie: 11\n")
+    with pytest.raises(UserError, match="patch_szie"):
+        static_params(str(f))
     with pytest.raises(UserError, match="no such preset"):
         static_params("nonexistent")
     with pytest.raises(UserError, match="patch_size"):
