@@ -3,30 +3,15 @@
 Every stage (convert, upsample, augment, embeddings) writes through these functions and every
 reader (loader, info, validate) relies on the layout and the completion markers they maintain.
 
-Layout (you may add groups, arrays and attrs; never rename)::
-
-    STORE/                      zarr v3 group; attrs: format "vo-adapt", schema_version (int),
-                                producer ("vo-adapt <version>")
-      <env>/<difficulty>/<traj>/   e.g. Fixture/Data_easy/P000; attrs:
-            rate_hz, width, height, K (3x3 nested list, pixels), camera, world_frame "ned",
-            camera_axes "opencv" (x right, y down, z forward), source (where it came from),
-            stages [{name, config, version}, ...] (every stage that wrote into the group, in order),
-            complete (true only once every base array of the group is written)
-        rgb           (T,H,W,3)   uint8     RGB order
-        depth_m       (T,H,W)     float32   z-depth, metres
-        flow_px       (T-1,H,W,2) float32   forward flow i -> i+1 at frame i's pixels (u, v), pixels
-        flow_mask     (T-1,H,W)   uint8     TartanAir codes: 0 valid, 1/10 occluded, 100 out of view
-        T_world_cam   (T,4,4)     float64   camera-to-world, OpenCV camera axes, NED world
-        stamp_s       (T,)        float64   seconds, strictly increasing
-        ...                                 later stages add arrays with :func:`add_array`, e.g.
-                                            valid, source_index, images/<regime>, embed/<id>/<regime>;
-                                            each carries its own ``complete`` attr
+The layout (groups, arrays, attrs, flow-mask codes) is written down once, in ``docs/store.md``;
+:func:`base_arrays` and :data:`TRAJECTORY_ATTRS` are its base arrays and attrs in code. You may
+add groups, arrays and attrs; never rename.
 
 Rules the functions enforce:
 
 - Arrays are chunked along time only, whole frames per chunk (``chunk_frames`` for per-frame
   images; a long chunk for small per-frame records like poses and stamps), and compressed with the
-  named codecs of :data:`CODECS`, chosen by measurement (README, "Compression (measured)").
+  named codecs of :data:`CODECS`, chosen by measurement (``docs/convert.md``, "Compression").
 - A trajectory group is created (or re-created, dropping whatever an interrupted run left) by
   :func:`begin_trajectory` with ``complete = false``; :func:`mark_complete` is the last write.
   An added array likewise starts with ``complete = false`` until :func:`mark_array_complete`.
@@ -74,8 +59,8 @@ def _blosc(cname: str, clevel: int, shuffle: str) -> zc.BloscCodec:
     return zc.BloscCodec(cname=cname, clevel=clevel, shuffle=shuffle)
 
 
-# Named compressors per array, chosen by measurement on 640 px fixture scenes (README,
-# "Compression (measured)"; `benchmarks/bench_convert.py --codecs`): the best ratio whose encode
+# Named compressors per array, chosen by measurement on 640 px fixture scenes (docs/convert.md,
+# "Compression"; `benchmarks/bench_convert.py --codecs`): the best ratio whose encode
 # stays cheap next to PNG decoding (ingest must cost at most 1.5x the decode). Keys are array
 # names, or the first path element of nested arrays ("images", "embed"); others fall back by dtype.
 CODECS: dict[str, tuple[Any, ...]] = {
