@@ -318,7 +318,7 @@ def test_flow_blur_matches_a_sub_frame_rendered_reference(tmp_path):
     """Fixture scene -> synth -> convert -> augment (cubic taps); the reference averages renders
     across the exposure. At 100 ms the blur is several px and the flow-based blur must be much
     closer to the reference than the sharp frame; at 12.5 ms (sub-pixel motion at 96 px) it must
-    not be noticeably worse. Measured values are in the README ("Augment")."""
+    not be noticeably worse. Measured values are in docs/augment.md ("Interpolation of the taps")."""
     psnr = _sub_frame_psnr(tmp_path, (12.5, 100.0), frames=(1, 3))
     blur, nominal = psnr[100.0][:, 0], psnr[100.0][:, 1]
     assert blur.min() >= 40.0 and (blur - nominal).min() >= 2.0, psnr[100.0]

@@ -79,7 +79,7 @@ class AugmentConfig:
         interpolation: how the blur's taps sample the frame: ``cubic`` (default) or ``linear``
             (bilinear, about 3x faster). Bilinear look-ups at fractional positions also low-pass
             the image: on the fixture scenes (96 px, 12.5 ms) bilinear taps match a sub-frame
-            rendered reference 5 dB worse than cubic ones (README, "Augment").
+            rendered reference 5 dB worse than cubic ones (docs/augment.md, "Interpolation of the taps").
     """
 
     regimes: tuple[Regime, ...] = tuple(Regime)
