@@ -91,7 +91,10 @@ class ObsLayout:
 
 
 class ActionToParams(nn.Module):
-    """(B, 3) actions -> (fast (B,) int64, patch (B,) int64, ransac_px (B,) float64), as params.py."""
+    """(B, 3) actions -> (fast (B,) int64, patch (B,) int64, ransac_px (B,) float64).
+
+    The same mapping as :func:`vo_rl.scoring.params.params_from_action`.
+    """
 
     def __init__(self) -> None:
         super().__init__()

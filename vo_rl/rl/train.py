@@ -15,8 +15,9 @@ Run directory (``--out runs/NAME``), the contract that evaluation and export rea
                           height, K, offset}, ...] (the split index the critic saw)
       env.json           what a deployment needs to rebuild observations: {"obs_dim",
                           "obs_layout" (slices), "priv_dim", "fourier_bands", "env" (EnvConfig
-                          as a dict), "encoder_id", "encoder_dir": "encoder", "action": "params.py
-                          grids, action in [-1, 1]^3 -> (fast_threshold, patch_size, ransac_px)"}
+                          as a dict), "encoder_id", "encoder_dir": "encoder", "action":
+                          "vo_rl.scoring.params: action in [-1, 1]^3 -> (fast_threshold,
+                          patch_size, ransac_px)"}
       encoder/           copy of the frozen encoder (encoder.pt + encoder.json)
       checkpoints/       ckpt_<num_timesteps>_steps.zip  (PPO.save: policy, optimiser, step count)
       tb/                tensorboard logs (PPO_1/...; a resume appends to the same run)
