@@ -15,6 +15,7 @@ from typing import Any, Callable, Sequence
 
 from vo_data import store
 from vo_data.errors import UserError
+from vo_data.progress import progress_bar
 
 SKIPPED = "skipped"
 FAILED = "failed"
@@ -111,15 +112,6 @@ def finished_frames(root, key: str, stage: str, config: dict, where: str, done: 
     return int(group["stamp_s"].shape[0])
 
 
-def _progress_bar(label: str):
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-    console = Console(stderr=True)
-    return Progress(TextColumn(label), BarColumn(), MofNCompleteColumn(), TextColumn("frames"),
-                    TimeRemainingColumn(), console=console, disable=not console.is_terminal, transient=True)
-
-
 def run_stage(fn: Callable[..., Outcome], tasks: Sequence[Any], totals: Sequence[int], *, stage: str,
               done: str, store_url: str, workers: int = 1, scheduler: str | None = None,
               show_progress: bool = True) -> StageReport:
@@ -140,7 +132,7 @@ def run_stage(fn: Callable[..., Outcome], tasks: Sequence[Any], totals: Sequence
     from vo_data.parallel import run_tasks, runs_serially
 
     serial = runs_serially(workers, scheduler, len(tasks))
-    with _progress_bar(stage) as bar:
+    with progress_bar(stage, unit="frames") as bar:
         bar_id = bar.add_task(stage, total=sum(totals) or None, visible=show_progress)
 
         def on_done(i: int, outcome: Outcome) -> None:

@@ -33,6 +33,7 @@ from vo_data import tartanair as ta
 from vo_data.config import check_range
 from vo_data.errors import UserError
 from vo_data.geometry import FlowMask
+from vo_data.progress import progress_bar
 from vo_data.synth.fixture import SYNTH_VERSION, Fixture, fixture
 
 #: Hidden folder of OUT_ROOT holding the parameter records, ``<env>/<difficulty>/<traj>.json``.
@@ -165,15 +166,6 @@ def write_synth(out_root: Path, cfg: SynthConfig, progress: bool = True) -> Synt
         UserError: a trajectory folder exists with other parameters (or without a record, so not
             from synth) and ``cfg.overwrite`` is false; ``out_root`` is a file.
     """
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        SpinnerColumn,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
 
     out_root = Path(out_root)
     if out_root.exists() and not out_root.is_dir():
@@ -202,10 +194,8 @@ def write_synth(out_root: Path, cfg: SynthConfig, progress: bool = True) -> Synt
         for stale in (base / f".{trajectory_name(i)}.partial", base / f".{trajectory_name(i)}.old"):
             if stale.exists():
                 shutil.rmtree(stale)
-    columns = (SpinnerColumn(), TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-               TextColumn("frames"), TextColumn("{task.fields[fps]}"), TimeElapsedColumn(),
-               TextColumn("eta"), TimeRemainingColumn())
-    with Progress(*columns, disable=not progress, transient=False) as bar:
+    with progress_bar("synth", unit="frames", fields=("{task.fields[fps]}",), enabled=progress,
+                      transient=False) as bar:
         task = bar.add_task("synth", total=len(todo) * cfg.frames, fps="")
         for i in todo:
             final = base / trajectory_name(i)

@@ -19,7 +19,6 @@ import dataclasses
 import re
 from pathlib import Path
 
-
 from vo_data.errors import UserError
 from vo_rl.frontend.config import FrontendParams, load_frontend_preset
 

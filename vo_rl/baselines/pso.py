@@ -22,8 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import multiprocessing as mp
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Hashable, Sequence
@@ -35,6 +33,8 @@ from vo_data import atomic
 from vo_data import store as vstore
 from vo_data.config import check_range, config_to_dict, read_yaml_mapping
 from vo_data.errors import UserError
+from vo_data.pool import process_pool
+from vo_data.progress import progress_bar
 from vo_rl import __version__
 from vo_rl.frontend.config import FrontendParams
 from vo_rl.rl.rollout import StaticController, mean_reward, play
@@ -132,7 +132,7 @@ def maximize_pso(objective: Callable[[np.ndarray], float], cfg: PSOConfig, *,
     rewards: list[float] = []
     pool = None
     if cfg.workers > 1:
-        pool = ProcessPoolExecutor(max_workers=cfg.workers, mp_context=mp.get_context("spawn"))
+        pool = process_pool(cfg.workers)
     try:
         while len(actions) < cfg.budget:
             n = min(cfg.particles, cfg.budget - len(actions))
@@ -255,10 +255,7 @@ def optimise_static(stores: Sequence[str], config: str, section: str, split: str
     cb = None
     bar = None
     if progress:
-        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-        bar = Progress(TextColumn("pso"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                       TextColumn("best {task.fields[best]:.4f}"), TimeElapsedColumn(), transient=True)
+        bar = progress_bar("pso", unit="evaluations", fields=("best {task.fields[best]:.4f}",))
         task = bar.add_task("pso", total=pso.budget, best=float("nan"))
         cb = lambda done, total, best: bar.update(task, completed=done, best=best)  # noqa: E731
     try:

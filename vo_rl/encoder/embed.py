@@ -21,6 +21,7 @@ import numpy as np
 
 from vo_data import store as vstore
 from vo_data.errors import UserError
+from vo_data.progress import progress_bar
 from vo_data.regimes import Regime
 from vo_rl.encoder.model import EMBED_DIM, embed_gray, load_encoder
 from vo_rl.streams.loader import embed_path
@@ -52,7 +53,6 @@ def embed_store(store_url: str | Path, encoder_dir: str | Path,
     Raises:
         UserError: not a store, no complete trajectory, or a bad encoder directory.
     """
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 
     encoder, enc_id = load_encoder(encoder_dir)
@@ -73,8 +73,7 @@ def embed_store(store_url: str | Path, encoder_dir: str | Path,
             else:
                 todo.append((key, regime))
     total = sum(int(root[k][r.array_path].shape[0]) for k, r in todo)
-    with Progress(TextColumn("[bold]embed"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                  disable=not show_progress) as bar:
+    with progress_bar("embed", unit="frames", enabled=show_progress) as bar:
         task = bar.add_task("embed", total=total or None)
         for key, regime in todo:
             group = root[key]

@@ -42,6 +42,7 @@ from stable_baselines3.common.utils import set_random_seed
 from vo_data import store as vstore
 from vo_data.config import check_range, config_to_dict, load_config, read_yaml_mapping
 from vo_data.errors import UserError
+from vo_data.progress import progress_bar
 from vo_rl.encoder.model import EMBED_DIM, ImageEncoder, freeze, read_encoder_meta, save_encoder
 from vo_rl.frontend import KLTFrontend
 from vo_rl.frontend.config import FrontendConfig
@@ -261,10 +262,8 @@ def _progress_callback(total: int):
             self._bar = None
 
         def _on_training_start(self) -> None:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-            self._bar = Progress(TextColumn("[bold]pretrain-encoder"), BarColumn(), MofNCompleteColumn(),
-                                 TextColumn("drift {task.fields[drift]}"), TimeRemainingColumn())
+            self._bar = progress_bar("pretrain-encoder", unit="rounds", fields=("drift {task.fields[drift]}",),
+                                     transient=False)
             self._bar.start()
             self._task = self._bar.add_task("pretrain", total=total, drift="-")
 

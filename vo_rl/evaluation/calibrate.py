@@ -27,6 +27,7 @@ from vo_data import atomic
 from vo_data import store as vstore
 from vo_data.config import check_range, config_to_dict
 from vo_data.errors import UserError
+from vo_data.progress import progress_bar
 from vo_data.regimes import Regime
 from vo_rl.evaluation.track import image_source, intrinsics, iter_frames, warm_up
 from vo_rl.frontend import KLTFrontend
@@ -158,9 +159,7 @@ def collect_samples(store: str, frontend_cfg: Any, cfg: CalibrationConfig,
             warm_up(KLTFrontend(frontend_cfg, intrinsics(first)), warm.gray,
                     action_params.params_from_index(20, 6, 80))
         if progress:
-            from rich.progress import Progress
-
-            bar = Progress(transient=True)
+            bar = progress_bar("calibrate-runtime", unit="settings")
             bar.start()
             task = bar.add_task("calibrate-runtime", total=cfg.settings)
         for _ in range(cfg.settings):

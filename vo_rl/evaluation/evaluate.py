@@ -36,9 +36,8 @@ import dataclasses
 import hashlib
 import json
 import math
-import multiprocessing as mp
 import re
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,6 +49,8 @@ from vo_data import atomic
 from vo_data import store as vstore
 from vo_data.config import check_range, config_to_dict, load_config, read_yaml_mapping
 from vo_data.errors import UserError
+from vo_data.pool import process_pool
+from vo_data.progress import progress_bar
 from vo_rl import __version__
 from vo_rl.baselines.presets import static_params
 from vo_rl.baselines.pso import load_pso_result
@@ -384,9 +385,7 @@ def _run_jobs(jobs: Sequence[Job], workers: int, progress: bool) -> None:
 
     bar_ctx = nullcontext(None)
     if progress:
-        from rich.progress import Progress
-
-        bar_ctx = Progress(transient=True)
+        bar_ctx = progress_bar(f"evaluate {len(jobs)} runs", unit="updates")
     with bar_ctx as bar:
         task = bar.add_task(f"evaluate {len(jobs)} runs", total=total) if bar else None
         if workers <= 1 or len(jobs) == 1:
@@ -394,8 +393,7 @@ def _run_jobs(jobs: Sequence[Job], workers: int, progress: bool) -> None:
                 run_job(j, (lambda n: bar.advance(task, n)) if bar else None)
             return
 
-        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)),
-                                 mp_context=mp.get_context("spawn")) as pool:
+        with process_pool(min(workers, len(jobs))) as pool:
             futs = {pool.submit(run_job, j): j for j in jobs}
             for f in as_completed(futs):
                 f.result()

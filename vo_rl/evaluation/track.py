@@ -29,6 +29,7 @@ import numpy as np
 from vo_data import atomic
 from vo_data import store as vstore
 from vo_data.errors import UserError
+from vo_data.progress import progress_bar
 from vo_data.regimes import Regime
 from vo_rl.frontend import KLTFrontend
 from vo_rl.scoring.record import Frame, frame_record, write_jsonl
@@ -164,9 +165,7 @@ def run_track(store: str, trajectory: str, regime: Regime, params: Any, frontend
     records: list[dict[str, Any]] = []
     it = track_frames(frontend, iter_frames(group, source, 0, n), params, reward_cfg, runtime_cfg)
     if progress:
-        from rich.progress import Progress
-
-        with Progress(transient=True) as bar:
+        with progress_bar(f"track {trajectory} [{source}]", unit="frames") as bar:
             task = bar.add_task(f"track {trajectory} [{source}]", total=n)
             for rec, _ in it:
                 records.append({**rec, **extra})

@@ -14,6 +14,7 @@ import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
 from vo_data import atomic
+from vo_data.progress import progress_bar
 
 #: Step-info keys averaged per rollout into tensorboard (``reward/<key>``).
 LOGGED_TERMS = ("reward", "r_track", "r_cov", "r_comp", "Q", "N_eff", "coverage", "tau_hat_ms",
@@ -101,18 +102,9 @@ class RichProgress(BaseCallback):
         self._rewards: list[float] = []
 
     def _on_training_start(self) -> None:
-        from rich.progress import (
-            BarColumn,
-            MofNCompleteColumn,
-            Progress,
-            TextColumn,
-            TimeElapsedColumn,
-            TimeRemainingColumn,
-        )
-
-        self._progress = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
-                                  TextColumn("{task.fields[rate]} tr/s  reward {task.fields[reward]}"),
-                                  TimeElapsedColumn(), TimeRemainingColumn(), transient=False)
+        self._progress = progress_bar("train", unit="transitions",
+                                      fields=("{task.fields[rate]} tr/s  reward {task.fields[reward]}",),
+                                      transient=False)
         self._progress.start()
         self._task = self._progress.add_task("train", total=self.total, completed=self.num_timesteps,
                                              rate="-", reward="-")
