@@ -26,6 +26,7 @@ STORE is a local path or any URL zarr accepts (fsspec: ``s3://``, ``gs://``, ``m
 
 from __future__ import annotations
 
+import hashlib
 import json
 import warnings
 from pathlib import Path
@@ -393,6 +394,22 @@ def is_array_complete(group: zarr.Group, name: str) -> bool:
     if "complete" in arr.attrs:
         return arr.attrs["complete"] is True
     return is_complete(group)
+
+
+def array_fingerprint(group: zarr.Group, name: str) -> str | None:
+    """SHA-256 of what determines array ``name``'s bytes: its attrs (stage parameters, seeds),
+    without the ``complete`` flag; None when the array is absent.
+
+    Caches derived from an array (embeddings, evaluation records, PSO results) record this and
+    are stale when it changes: a stream rebuilt with other parameters has other attrs, and a
+    rebuilt trajectory group starts without derived arrays.
+    """
+    try:
+        arr = group[name]
+    except KeyError:
+        return None
+    attrs = {k: v for k, v in arr.attrs.asdict().items() if k != "complete"}
+    return hashlib.sha256(json.dumps(attrs, sort_keys=True, default=str).encode()).hexdigest()
 
 
 def write_frames(arr: zarr.Array, start: int, data: np.ndarray) -> None:

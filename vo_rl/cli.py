@@ -5,6 +5,7 @@ Heavy imports happen inside the commands so that ``--help`` stays instant.
 
 from __future__ import annotations
 
+import json
 import sys
 
 import typer
@@ -191,7 +192,8 @@ def train(
                  "encoder": encoder, "vec_env": "dummy" if dummy_vec_env else None}
     cfg = load_train_config(config, section, overrides)
     run_dir = run(data, cfg, out, resume=resume, argv=sys.argv, progress=not quiet)
-    print(f"{run_dir}: model.zip ({cfg.total_steps} transitions)")
+    final = json.loads((run_dir / "final.json").read_text())
+    print(f"{run_dir}: model.zip ({final['num_timesteps']} transitions)")
 
 
 @app.command()

@@ -10,8 +10,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
 from conftest import sigkill_when
+
 from vo_data import store
 from vo_data.regimes import Regime
 from vo_data.stages import augment as aug

@@ -11,9 +11,9 @@ from typing import Callable
 import cv2
 import numpy as np
 import pytest
-
-from factories.raw_tree import write_raw
 from conftest import run_vo_data
+from factories.raw_tree import write_raw
+
 from vo_data import store
 from vo_data.tartanair import depth_name, flow_name, rgb_name
 

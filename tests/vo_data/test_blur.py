@@ -6,8 +6,15 @@ import cv2
 import numpy as np
 import pytest
 
-from vo_data.blur import (MAX_TAP_SPACING_PX, exposure_motion, fill_invalid, invert_flow,
-                          motion_blur, motion_blur_linear, tap_count)
+from vo_data.blur import (
+    MAX_TAP_SPACING_PX,
+    exposure_motion,
+    fill_invalid,
+    invert_flow,
+    motion_blur,
+    motion_blur_linear,
+    tap_count,
+)
 
 GAMMA = 2.2
 

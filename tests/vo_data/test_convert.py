@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
+from conftest import run_vo_data, sigkill_when, tree_bytes
+from factories.raw_tree import write_raw
 from scipy.spatial.transform import Rotation
 
-from factories.raw_tree import write_raw
-from conftest import run_vo_data, sigkill_when, tree_bytes
 from vo_data import store
 from vo_data.stages.convert import ConvertConfig, convert
 

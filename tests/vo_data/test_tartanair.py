@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 from PIL import Image
 from scipy.spatial.transform import Rotation
-
-import cv2
 
 from vo_data import tartanair as ta
 from vo_data.errors import UserError

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
-
 from conftest import run_vo_data, sigkill_when, tree_bytes
+
 from vo_data import geometry as g
 from vo_data import render, store
 from vo_data.stages.upsample import UpsampleConfig, stage_config, upsample

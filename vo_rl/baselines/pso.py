@@ -40,7 +40,7 @@ from vo_rl.frontend.config import FrontendParams
 from vo_rl.rl.rollout import StaticController, mean_reward, play
 from vo_rl.rl.train import load_train_config
 from vo_rl.scoring.params import index_from_action, params_from_action
-from vo_rl.streams.splits import resolve_split
+from vo_rl.streams.splits import data_fingerprint, resolve_split
 
 # --------------------------------------------------------------------------------------------
 # PSO over [-1, 1]^3
@@ -238,6 +238,7 @@ def optimise_static(stores: Sequence[str], config: str, section: str, split: str
     out = Path(out)
     if out.suffix not in (".yaml", ".yml"):
         raise UserError(f"--out {out}: expected a .yaml path")
+    atomic.check_output(out, "file", "--out")
     tc = load_train_config(config, section)
     env_cfg = tc.env
     if s is not None:
@@ -246,7 +247,9 @@ def optimise_static(stores: Sequence[str], config: str, section: str, split: str
     refs = resolve_split(stores, tc.splits, split, env_cfg.loader.schedule.regimes)
     request = {"s": float(env_cfg.reward.s), "budget": pso.budget, "particles": pso.particles,
                "seed": pso.seed, "data": list(stores), "split": split,
-               "trajectories": [r.name for r in refs], "env": config_to_dict(env_cfg)}
+               "trajectories": [r.name for r in refs], "env": config_to_dict(env_cfg),
+               "data_fingerprint": data_fingerprint(refs, [r.array_path for r in env_cfg.loader.schedule.regimes]
+                                                    + ["flow_px", "flow_mask"])}
     if out.is_file():  # an identical request was answered already: idempotent rerun, no work
         done = read_yaml_mapping(out)
         if all(done.get(k) == v for k, v in request.items()):

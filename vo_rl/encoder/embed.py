@@ -24,7 +24,7 @@ from vo_data.errors import UserError
 from vo_data.progress import progress_bar
 from vo_data.regimes import Regime
 from vo_rl.encoder.model import EMBED_DIM, embed_gray, load_encoder
-from vo_rl.streams.loader import embed_path
+from vo_rl.streams.loader import embed_path, embedding_is_current
 
 
 @dataclass
@@ -68,7 +68,7 @@ def embed_store(store_url: str | Path, encoder_dir: str | Path,
         for regime in regimes:
             if not vstore.is_array_complete(group, regime.array_path):
                 report.missing.append((key, regime.value))
-            elif not force and vstore.is_array_complete(group, embed_path(enc_id, regime)):
+            elif not force and embedding_is_current(group, enc_id, regime):
                 report.skipped.append((key, regime.value))
             else:
                 todo.append((key, regime))
@@ -82,6 +82,7 @@ def embed_store(store_url: str | Path, encoder_dir: str | Path,
             arr = vstore.add_array(group, embed_path(enc_id, regime), (n, encoder_dim()), np.float32,
                                    attrs={"encoder_id": enc_id, "regime": regime.value,
                                           "source": regime.array_path,
+                                          "source_fingerprint": vstore.array_fingerprint(group, regime.array_path),
                                           "encoder_dir": str(Path(encoder_dir).resolve())})
             out_chunk, in_chunk = int(arr.chunks[0]), int(images.chunks[0])
             for start, stop in vstore.iter_chunk_ranges(n, out_chunk):

@@ -39,6 +39,7 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.utils import set_random_seed
 
+from vo_data import atomic
 from vo_data import store as vstore
 from vo_data.config import check_range, config_to_dict, load_config, read_yaml_mapping
 from vo_data.errors import UserError
@@ -218,7 +219,7 @@ def pretrain_encoder(stores: Sequence[str], cfg: PretrainConfig, out_dir: str | 
     """Train the encoder on the bandit with SAC, freeze and save it; returns the encoder id."""
 
 
-    out = Path(out_dir)
+    out = atomic.check_output(out_dir, "dir", "--out")
     stores = vstore.canonical_urls(stores)
     if (out / "encoder.json").is_file():
         done = read_encoder_meta(out)

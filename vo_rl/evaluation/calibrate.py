@@ -252,6 +252,8 @@ def calibrate_runtime(store: str, frontend_cfg: Any, cfg: CalibrationConfig,
                       out: str | Path | None = None, progress: bool = True,
                       report: Callable[[Calibration], None] | None = None) -> Calibration:
     """Collect samples, fit, optionally save the config; ``report`` prints the result."""
+    if out is not None:
+        atomic.check_output(out, "file", "--out")
     samples = collect_samples(store, frontend_cfg, cfg, progress=progress)
     cal = fit_samples(samples, beta0=cfg.beta0, clock=cfg.clock)
     if out is not None:

@@ -59,7 +59,8 @@ from vo_rl.evaluation import table as T
 from vo_rl.rl.rollout import PolicyController, StaticController, play
 from vo_rl.rl.train import TrainConfig, load_train_config
 from vo_rl.scoring.record import read_jsonl, write_jsonl
-from vo_rl.streams.splits import resolve_split
+from vo_rl.streams.loader import embed_path
+from vo_rl.streams.splits import data_fingerprint, resolve_split
 
 SEED_SUFFIX = re.compile(r"_seed\d+$")
 RATE_TOL_HZ = 1e-6
@@ -132,12 +133,14 @@ def resolve_methods(specs: Sequence[str]) -> list[MethodSpec]:
     if not specs:
         raise UserError("no --policy given; expected at least one (runs/NAME, pso.yaml, static:openvins)")
     methods = [parse_method(s) for s in specs]
-    seen: dict[str, str] = {}
+    seen: dict[str, MethodSpec] = {}
     for m in methods:
-        if m.run in seen:
-            raise UserError(f"--policy {m.source}: run label {m.run!r} also used by {seen[m.run]}; "
+        other = seen.get(file_label(m.run))
+        if other is not None:
+            same = "run label" if other.run == m.run else f"file name {file_label(m.run)!r} (from {other.run!r})"
+            raise UserError(f"--policy {m.source}: {same} also used by {other.source}; "
                             "expected distinct runs (name one with LABEL=SPEC)")
-        seen[m.run] = m.source
+        seen[file_label(m.run)] = m
     return methods
 
 
@@ -257,8 +260,12 @@ def _fmt_num(v: float) -> str:
 
 def record_path(out: Path, run: str, s: float, rate_hz: float) -> Path:
     """``records/<run>__s<S>__<RATE>hz.jsonl`` (dots in numbers written as ``p``)."""
-    safe = re.sub(r"[^A-Za-z0-9_.-]+", "-", run)
-    return out / "records" / f"{safe}__s{_fmt_num(s)}__{_fmt_num(rate_hz)}hz.jsonl"
+    return out / "records" / f"{file_label(run)}__s{_fmt_num(s)}__{_fmt_num(rate_hz)}hz.jsonl"
+
+
+def file_label(run: str) -> str:
+    """The file-name form of a run label (runs whose labels map to one form are refused)."""
+    return re.sub(r"[^A-Za-z0-9_.-]+", "-", run)
 
 
 @dataclass(frozen=True)
@@ -277,13 +284,22 @@ class Job:
 
 def job_key(method: MethodSpec, s: float, rate_hz: float, refs: Sequence[Any], env_cfg: Any,
             seed: int) -> str:
-    """SHA-256 over everything a job's records depend on."""
+    """SHA-256 over everything a job's records depend on: the method (an RL run's model bytes),
+    the settings, and the identity of the data read (:func:`vo_rl.streams.splits.data_fingerprint`
+    of the regime streams, the flow, and the run's embedding caches), so a rebuild upstream
+    invalidates the records."""
+    regimes = env_cfg.loader.schedule.regimes
+    arrays = [r.array_path for r in regimes] + ["flow_px", "flow_mask"]
     payload = {"method": dataclasses.asdict(method) | {"params": repr(method.params)}, "s": s,
                "rate_hz": rate_hz, "refs": [dataclasses.asdict(r) for r in refs],
                "env": config_to_dict(env_cfg), "seed": seed, "version": __version__}
     if method.run_dir:
         model = Path(method.run_dir) / "model.zip"
-        payload["model_mtime"] = model.stat().st_mtime_ns if model.is_file() else None
+        payload["model_sha256"] = (hashlib.sha256(model.read_bytes()).hexdigest() if model.is_file()
+                                   else None)
+        enc = json.loads((Path(method.run_dir) / "env.json").read_text()).get("encoder_id")
+        arrays += [embed_path(enc, r) for r in regimes] if enc else []
+    payload["data"] = data_fingerprint(refs, arrays)
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()
 
 
@@ -337,6 +353,7 @@ class EvalResult:
 
 def evaluate(cfg: EvalConfig, *, progress: bool = True, warn: Callable[[str], None] = print) -> EvalResult:
     """Run every method at every (s, rate) and write records, tables and figures into ``cfg.out``."""
+    atomic.check_output(cfg.out, "dir", "--out")
     methods = resolve_methods(cfg.policies)
     splits, env_cfg, settings_from = load_settings(cfg, methods)
     stores = vstore.canonical_urls(cfg.data)

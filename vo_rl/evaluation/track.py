@@ -145,6 +145,9 @@ def run_track(store: str, trajectory: str, regime: Regime, params: Any, frontend
         notice: where notices go (the fallback to ``rgb``).
         progress: show a rich progress bar.
     """
+    for path, what in ((json_out, "--json"), (plot_out, "--plot")):
+        if path is not None:
+            atomic.check_output(path, "file", what)
     root = vstore.open_store(store, "r")
     group = vstore.trajectory_group(root, trajectory)
     if not vstore.is_complete(group):

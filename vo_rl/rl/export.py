@@ -319,9 +319,9 @@ def export_run(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None,
     run = Path(run_dir)
     if not run.is_dir():
         raise UserError(f"{run}: no such run directory; expected one written by `vo-rl train`")
+    out = atomic.check_output(Path(out_dir) if out_dir else run / "export", "dir", "--out")
     deploy, layout, env_json = load_deployable(run, image_dtype)
     h, w = _image_size(run, height, width)
-    out = Path(out_dir) if out_dir else run / "export"
     env_cfg = env_json.get("env", {})
     extra = {"run": str(run.resolve()), "encoder_id": env_json.get("encoder_id"),
              "trained_s": (env_cfg.get("reward") or {}).get("s"),

@@ -39,14 +39,17 @@ from __future__ import annotations
 import dataclasses
 import datetime as _dt
 import json
+import pickle
 import re
 import shutil
 import subprocess
+import sys
 import time
+import zipfile
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import cv2
 from stable_baselines3 import PPO
@@ -220,11 +223,41 @@ def _write_json(path: Path, obj: Any) -> None:
     atomic.write_json(path, obj, indent=2, sort_keys=True)
 
 
-def latest_checkpoint(run_dir: str | Path) -> Path | None:
-    """The checkpoint with the most steps in ``run_dir/checkpoints`` (None if there is none)."""
+def checkpoints(run_dir: str | Path) -> list[Path]:
+    """The checkpoints in ``run_dir/checkpoints``, newest (most steps) first."""
     ck = Path(run_dir) / "checkpoints"
     found = [(int(m.group(1)), p) for p in ck.glob("ckpt_*_steps.zip") if (m := CHECKPOINT_RE.search(p.name))]
-    return max(found)[1] if found else None
+    return [p for _, p in sorted(found, reverse=True)]
+
+
+def latest_checkpoint(run_dir: str | Path) -> Path | None:
+    """The checkpoint with the most steps in ``run_dir/checkpoints`` (None if there is none)."""
+    found = checkpoints(run_dir)
+    return found[0] if found else None
+
+
+def _load_ppo(path: Path, **kwargs: Any) -> PPO:
+    """``PPO.load`` with a one-line UserError for an unreadable (truncated, corrupt) zip."""
+    try:
+        return PPO.load(str(path), custom_objects=_POLICY_CLASS, **kwargs)
+    except (zipfile.BadZipFile, EOFError, KeyError, ValueError, RuntimeError, OSError,
+            pickle.UnpicklingError) as e:
+        raise UserError(f"{path}: unreadable SB3 model ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}); "
+                        "expected a complete model.zip or checkpoint written by `vo-rl train`") from None
+
+
+def load_newest_checkpoint(run_dir: str | Path, warn: Callable[[str], None], **kwargs: Any) -> tuple[PPO, Path] | None:
+    """The newest checkpoint of a run that loads, and its path; a corrupt newest one is skipped
+    with a warning (the previous one is used). None when there is no checkpoint at all."""
+    found = checkpoints(run_dir)
+    for i, path in enumerate(found):
+        try:
+            return _load_ppo(path, **kwargs), path
+        except UserError as e:
+            if i + 1 == len(found):
+                raise
+            warn(f"warning: {e}; falling back to {found[i + 1].name}")
+    return None
 
 
 def env_spec(cfg: TrainConfig, encoder_id: str) -> dict[str, Any]:
@@ -253,8 +286,7 @@ def load_run(run_dir: str | Path, device: str = "cpu") -> tuple[Any, dict[str, A
     path = run / "model.zip" if (run / "final.json").is_file() else latest_checkpoint(run)
     if path is None or not Path(path).is_file() or not (run / "env.json").is_file():
         raise UserError(f"{run}: no trained model; expected a run directory written by `vo-rl train`")
-    return (PPO.load(str(path), device=device, custom_objects=_POLICY_CLASS),
-            json.loads((run / "env.json").read_text()))
+    return _load_ppo(Path(path), device=device), json.loads((run / "env.json").read_text())
 
 
 # ----------------------------------------------------------------------------- envs
@@ -303,6 +335,11 @@ def _prepare_run_dir(out: Path, cfg: TrainConfig, resume: bool, argv: Sequence[s
     """Create or check the run directory; returns whether a finished run is already there."""
     if out.exists() and any(out.iterdir()) and not resume:
         raise UserError(f"{out}: run directory exists and is not empty; expected a new --out or --resume")
+    if resume and (out / "run.json").is_file():
+        before = json.loads((out / "run.json").read_text()).get("data")
+        if before is not None and list(before) != list(stores):
+            raise UserError(f"{out}: --resume with other --data ({list(stores)}); the run was trained on "
+                            f"{before}; expected the same stores (or a new --out)")
     if resume and (out / "config.yaml").is_file():
         old = read_yaml_mapping(out / "config.yaml")
         new = config_to_dict(cfg)
@@ -324,18 +361,22 @@ def _prepare_run_dir(out: Path, cfg: TrainConfig, resume: bool, argv: Sequence[s
 
 
 def train(stores: Sequence[str], cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False,
-          argv: Sequence[str] = (), progress: bool = True) -> Path:
+          argv: Sequence[str] = (), progress: bool = True,
+          notice: Callable[[str], None] = lambda m: print(m, file=sys.stderr)) -> Path:
     """Train a policy; returns the run directory (layout in the module docstring).
 
     Args:
         stores: store paths/URLs holding the split's trajectories (regime streams needed).
         cfg: the resolved training config.
         out_dir: run directory.
-        resume: continue from the newest checkpoint of ``out_dir`` (fresh start if none).
+        resume: continue from the newest checkpoint of ``out_dir`` that loads (a corrupt newest one
+            is skipped with a warning; with none at all it says so and starts fresh); the stores
+            must be the run's own.
         argv: the command line, recorded in run.json.
         progress: show a rich progress bar.
+        notice: where warnings and notices go (default stderr).
     """
-    out = Path(out_dir)
+    out = atomic.check_output(out_dir, "dir", "--out")
     if not cfg.encoder:
         raise UserError("encoder: no encoder directory; expected `encoder:` in the config or "
                         "--encoder DIR (make one with `vo-rl pretrain-encoder`)")
@@ -353,25 +394,28 @@ def train(stores: Sequence[str], cfg: TrainConfig, out_dir: str | Path, *, resum
     if not (enc_dst / "encoder.json").is_file():
         shutil.copytree(enc_src, enc_dst, dirs_exist_ok=True)
     _write_json(out / "env.json", env_spec(cfg, encoder_id))
-    return _learn(refs, cfg, out, str(enc_dst.resolve()), encoder_id, resume, argv, progress)
+    return _learn(refs, cfg, out, str(enc_dst.resolve()), encoder_id, resume, argv, progress, notice)
 
 
 def _learn(refs: list[TrajRef], cfg: TrainConfig, out: Path, encoder_dir: str, encoder_id: str,
-           resume: bool, argv: Sequence[str], progress: bool) -> Path:
-
-    ckpt = latest_checkpoint(out) if resume else None
-    done_steps = 0
-    if ckpt is not None:
-        done_steps = int(CHECKPOINT_RE.search(ckpt.name).group(1))
+           resume: bool, argv: Sequence[str], progress: bool, notice: Callable[[str], None]) -> Path:
+    loaded = load_newest_checkpoint(out, notice, device=cfg.device, tensorboard_log=str(out / "tb")) \
+        if resume else None
+    if resume and loaded is None:
+        notice(f"{out}: --resume found no checkpoint in {out / 'checkpoints'}; starting fresh")
+    model, ckpt = loaded if loaded is not None else (None, None)
+    done_steps = int(CHECKPOINT_RE.search(ckpt.name).group(1)) if ckpt is not None else 0
+    if done_steps > cfg.total_steps:
+        raise UserError(f"{ckpt}: checkpoint at {done_steps} transitions is past total_steps = "
+                        f"{cfg.total_steps}; expected total_steps >= {done_steps} to resume")
     vec = make_vec_env(refs, cfg, encoder_dir, encoder_id, (done_steps,) if ckpt else ())
     try:
         set_random_seed(cfg.seed + done_steps)
-        if ckpt is not None:
-            model = PPO.load(str(ckpt), env=vec, device=cfg.device, tensorboard_log=str(out / "tb"),
-                             custom_objects=_POLICY_CLASS)
-            model._last_obs = None  # the envs are fresh: make learn() reset them
+        if model is not None:
+            model.set_env(vec)  # the envs are fresh: set_env clears the last observation, learn() resets
             run = json.loads((out / "run.json").read_text())
-            run["resumes"].append({"argv": list(argv), "num_timesteps": int(model.num_timesteps), "utc": _utc()})
+            run["resumes"].append({"argv": list(argv), "num_timesteps": int(model.num_timesteps),
+                                   "checkpoint": ckpt.name, "utc": _utc()})
             _write_json(out / "run.json", run)
         else:
             model = PPO(PrivilegedCriticPolicy, vec, device=cfg.device, tensorboard_log=str(out / "tb"),

@@ -91,6 +91,15 @@ def embed_path(encoder_id: str, regime: Regime) -> str:
     return f"{EMBED_GROUP}/{encoder_id}/{regime.value}"
 
 
+def embedding_is_current(group: Any, encoder_id: str, regime: Regime) -> bool:
+    """Whether ``group`` holds a complete embedding cache of ``regime`` by ``encoder_id`` computed
+    from the stream as it is now (a stream rebuilt with other parameters makes it stale)."""
+    path = embed_path(encoder_id, regime)
+    if not vstore.is_array_complete(group, path):
+        return False
+    return group[path].attrs.get("source_fingerprint") == vstore.array_fingerprint(group, regime.array_path)
+
+
 class ChunkReader:
     """Row access along axis 0 of one zarr array, a whole chunk at a time, with prefetch.
 
@@ -213,7 +222,11 @@ class RegimeStream:
         """The reader of ``path`` in ``seq``'s trajectory (None, remembered, if it is absent)."""
         if path not in seq.readers:
             group = self._group(seq.ref)
-            seq.readers[path] = ChunkReader(group[path], self._executor) if vstore.is_array_complete(group, path) else None
+            if path.startswith(EMBED_GROUP + "/"):   # a stale embedding cache is no cache
+                ok = embedding_is_current(group, self.encoder_id, Regime(path.rsplit("/", 1)[1]))
+            else:
+                ok = vstore.is_array_complete(group, path)
+            seq.readers[path] = ChunkReader(group[path], self._executor) if ok else None
         return seq.readers[path]
 
     def _image_readers(self, seq: _Sequence, regime: Regime) -> list[ChunkReader]:

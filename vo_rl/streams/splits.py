@@ -10,8 +10,10 @@ frame index the privileged critic sees.
 from __future__ import annotations
 
 import fnmatch
+import hashlib
+import json
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Any, Sequence
 
 from vo_data import store as vstore
 from vo_data.errors import UserError
@@ -117,6 +119,27 @@ def complete_trajectories(store: str) -> list[str]:
     """Sorted keys of the complete trajectories of ``store``."""
     return vstore.list_trajectories(vstore.open_store(store, mode="r"), complete_only=True)
 
+
+
+def data_fingerprint(refs: Sequence[TrajRef], arrays: Sequence[str]) -> str:
+    """SHA-256 identity of the data ``arrays`` of ``refs`` hold, for cache keys.
+
+    Covers each store's schema version, each trajectory's stage records (``convert``,
+    ``upsample``, ... with their parameters; embedding records excluded: an embedding of another
+    encoder changes nothing read here) and each listed array's :func:`vo_data.store.array_fingerprint`.
+    Any rebuild upstream changes it.
+    """
+    roots: dict[str, Any] = {}
+    parts = []
+    for r in refs:
+        if r.store not in roots:
+            roots[r.store] = vstore.open_store(r.store, mode="r")
+        group = vstore.trajectory_group(roots[r.store], r.key)
+        parts.append({"store": r.store, "key": r.key,
+                      "schema_version": roots[r.store].attrs.get("schema_version"),
+                      "stages": [s for s in group.attrs.get("stages", []) if s.get("name") != "embed"],
+                      "arrays": {a: vstore.array_fingerprint(group, a) for a in arrays}})
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
 
 
 def describe_trajectory(store: str, key: str, offset: int, regimes: Sequence[Regime],

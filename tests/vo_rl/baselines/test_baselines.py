@@ -114,12 +114,12 @@ def test_pso_on_fixture_data_improves_the_training_reward(tmp_path):
     import sys
 
     import yaml
-
     from conftest import make_fixture_store
+
     from vo_rl.baselines.pso import load_pso_result
     from vo_rl.rl.rollout import StaticController, mean_reward, play
-    from vo_rl.streams.splits import resolve_split
     from vo_rl.rl.train import load_train_config
+    from vo_rl.streams.splits import resolve_split
 
     store = make_fixture_store(tmp_path / "data", trajectories=2, frames=12, size=64)
     cfg = tmp_path / "train.yaml"

@@ -8,14 +8,21 @@ import json
 import numpy as np
 import pytest
 import torch
+from factories.coded_store import REGIMES, make_coded_store
 
 from vo_data import store as vstore
 from vo_data.errors import UserError
-from vo_rl.encoder.model import EMBED_DIM, ImageEncoder, embed_gray, encoder_id, freeze, load_encoder, save_encoder
-from vo_rl.streams.loader import LoaderConfig, RegimeStream, embed_path
+from vo_rl.encoder.model import (
+    EMBED_DIM,
+    ImageEncoder,
+    embed_gray,
+    encoder_id,
+    freeze,
+    load_encoder,
+    save_encoder,
+)
+from vo_rl.streams.loader import LoaderConfig, RegimeStream, embed_path, embedding_is_current
 from vo_rl.streams.splits import SplitConfig, resolve_split
-
-from factories.coded_store import REGIMES, make_coded_store
 
 
 def _trained_like_encoder(seed: int = 0) -> ImageEncoder:
@@ -129,6 +136,21 @@ def test_embedding_cache_equals_live_inference(tmp_path):
     assert third.written == [("Coded/Data_easy/P000", "blur")]
     g = vstore.open_store(url, "r")["Coded/Data_easy/P000"]
     assert np.array_equal(np.asarray(g[embed_path(enc_id, REGIMES[1])][:]), before)
+    # the stream rebuilt with other parameters (other attrs): its cache is stale, for the loader
+    # (which then has no embedding to offer) and for the next embed run (which recomputes it)
+    g = vstore.open_store(url, "r+")["Coded/Data_easy/P000"]
+    g[REGIMES[2].array_path].update_attributes({"exposure_ms": 99.0})
+    assert not embedding_is_current(g, enc_id, REGIMES[2]) and embedding_is_current(g, enc_id, REGIMES[0])
+    stream = RegimeStream(refs, LoaderConfig(), seed=0, encoder_id=enc_id)
+    seen: dict = {}
+    for _ in range(600):
+        f = stream.next()
+        seen.setdefault((f.ref.key, f.regime), set()).add(f.embedding is not None)
+    stale = ("Coded/Data_easy/P000", REGIMES[2])
+    assert all(v == ({False} if k == stale else {True}) for k, v in seen.items()), seen
+    assert stale in seen
+    fourth = embed_store(url, enc_dir, show_progress=False)
+    assert fourth.written == [("Coded/Data_easy/P000", REGIMES[2].value)]
 
 
 # ------------------------------------------------------------------ bandit pretraining

@@ -8,13 +8,15 @@ short regime holds so the schedule switches inside a trajectory, and two tiny RL
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
+import shutil
 
 import numpy as np
 import pytest
 import yaml
-
 from conftest import make_fixture_store
+
 from vo_data.errors import UserError
 
 FRAMES = 16
@@ -107,9 +109,9 @@ def test_play_builds_the_envs_observations_and_rewards(setup):
 
 
 def test_step_params_applies_off_grid_presets_and_records_every_update(setup):
-    from vo_rl.rl.env import EnvConfig, FrontendEnv
     from vo_rl.frontend.config import FrontendParams
-    from vo_rl.scoring.params import params_from_action, action_from_params
+    from vo_rl.rl.env import EnvConfig, FrontendEnv
+    from vo_rl.scoring.params import action_from_params, params_from_action
     from vo_rl.scoring.reward import budget_terms
     from vo_rl.streams.splits import SplitConfig, resolve_split
 
@@ -132,8 +134,8 @@ def test_step_params_applies_off_grid_presets_and_records_every_update(setup):
 
 
 def test_same_seed_same_schedule_other_seed_other_schedule(setup):
-    from vo_rl.rl.rollout import StaticController, play
     from vo_rl.frontend.config import FrontendParams
+    from vo_rl.rl.rollout import StaticController, play
     from vo_rl.rl.train import load_train_config
     from vo_rl.streams.splits import resolve_split
 
@@ -284,3 +286,34 @@ def test_parallel_evaluation_equals_serial(setup, tmp_path):
                             workers=workers, plots=False), progress=False, warn=lambda m: None)
         tables.append((out / "table.csv").read_text())
     assert tables[0] == tables[1]
+
+
+def test_rebuilt_streams_invalidate_the_records_and_colliding_names_are_refused(setup, tmp_path):
+    from vo_data.stages.augment import AugmentConfig, augment
+    from vo_rl.evaluation.evaluate import EvalConfig, evaluate
+
+    store = tmp_path / "s10.zarr"
+    shutil.copytree(setup["s10"], store)
+    out = tmp_path / "eval"
+    cfg = EvalConfig(data=(str(store),), policies=("static:openvins",), out=str(out), rates_hz=(10.0,),
+                     s=(1.0,), config=setup["config"], workers=1, plots=False)
+
+    def rewards():
+        return [json.loads(x)["reward"] for x in open(out / "records" / "openvins__s1__10hz.jsonl")]
+
+    evaluate(cfg, progress=False, warn=lambda m: None)
+    before = rewards()
+    evaluate(cfg, progress=False, warn=lambda m: None)
+    assert json.loads((out / "evaluation.json").read_text())["jobs_reused"] == 1
+    # the streams rebuilt at another exposure and noise: the old records are not reused
+    augment(str(store), AugmentConfig(exposure_ms=100.0, noise_sigma=0.05), force=True, show_progress=False)
+    evaluate(cfg, progress=False, warn=lambda m: None)
+    assert json.loads((out / "evaluation.json").read_text())["jobs_run"] == 1
+    assert rewards() != before
+    # two labels that map to one file name, and one store given twice
+    with pytest.raises(UserError, match="file name 'x-y'"):
+        evaluate(dataclasses.replace(cfg, policies=("x y=static:openvins", "x-y=static:20,15,2.0")),
+                 progress=False)
+    with pytest.raises(UserError, match="the same store"):
+        evaluate(dataclasses.replace(cfg, data=(str(store), str(tmp_path / "." / "s10.zarr"))),
+                 progress=False)

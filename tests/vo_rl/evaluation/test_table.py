@@ -8,7 +8,15 @@ import math
 import numpy as np
 import pytest
 
-from vo_rl.evaluation.table import METRIC_COLUMNS, TABLE_COLUMNS, aggregate, best_cells, markdown_text, summarize_run, write_tables
+from vo_rl.evaluation.table import (
+    METRIC_COLUMNS,
+    TABLE_COLUMNS,
+    aggregate,
+    best_cells,
+    markdown_text,
+    summarize_run,
+    write_tables,
+)
 
 
 def fake_records(rng: np.random.Generator, n: int, scale: float = 1.0) -> list[dict]:

@@ -10,8 +10,7 @@ import pytest
 from skimage import data
 
 from vo_data.errors import UserError
-from vo_rl.frontend import (FrontendConfig, FrontendParams, HistogramMethod, KLTFrontend,
-                            load_frontend_preset)
+from vo_rl.frontend import FrontendConfig, FrontendParams, HistogramMethod, KLTFrontend, load_frontend_preset
 
 SIZE = 128
 K = np.array([[64.0, 0, 63.5], [0, 64.0, 63.5], [0, 0, 1]])

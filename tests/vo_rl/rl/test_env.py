@@ -10,11 +10,21 @@ import numpy as np
 import pytest
 
 from vo_data import store as vstore
-from vo_rl.scoring import params as P
 from vo_rl.encoder.model import embed_gray, load_encoder
-from vo_rl.rl.env import INDEX_FIRST_STEP, INDEX_NEW_SEQUENCE, OBS_DIM, SLICE_COUNTS, SLICE_EMBED, SLICE_PARAMS, EnvConfig, FrontendEnv, fourier_features
 from vo_rl.frontend.config import FrontendConfig
 from vo_rl.frontend.tracker import KLTFrontend
+from vo_rl.rl.env import (
+    INDEX_FIRST_STEP,
+    INDEX_NEW_SEQUENCE,
+    OBS_DIM,
+    SLICE_COUNTS,
+    SLICE_EMBED,
+    SLICE_PARAMS,
+    EnvConfig,
+    FrontendEnv,
+    fourier_features,
+)
+from vo_rl.scoring import params as P
 from vo_rl.scoring.reward import step_reward
 from vo_rl.streams.splits import SplitConfig, resolve_split
 

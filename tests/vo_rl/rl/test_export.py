@@ -10,9 +10,17 @@ import pytest
 import torch
 
 from vo_rl.encoder.model import ImageEncoder, embed_gray
-from vo_rl.rl.export import ActionToParams, DeployablePolicy, ObsLayout, export_policy, load_torchscript, params_batch, run_onnx
-from vo_rl.scoring.params import params_from_action
+from vo_rl.rl.export import (
+    ActionToParams,
+    DeployablePolicy,
+    ObsLayout,
+    export_policy,
+    load_torchscript,
+    params_batch,
+    run_onnx,
+)
 from vo_rl.rl.policy import DeterministicActor, PrivilegedCriticPolicy
+from vo_rl.scoring.params import params_from_action
 
 H = W = 64
 STATE_DIM = 7  # a stand-in for the env's non-image entries
@@ -139,8 +147,8 @@ def test_action_to_params_matches_params_module_at_bin_edges():
 def run_dir(tmp_path_factory):
     """A tiny real run of `vo_rl.rl.train` on a fixture store."""
     import yaml
-
     from conftest import make_fixture_store
+
     from vo_rl.encoder.model import save_encoder
     from vo_rl.rl.train import load_train_config, train
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -177,13 +178,13 @@ def test_short_training_beats_uniformly_random_actions(tmp_path, encoder_dir):
     settles on large patches everywhere (a safe static choice) rather than switching per regime.
     """
     import torch
-
     from conftest import make_fixture_store
+
     from vo_rl.encoder.embed import embed_store
     from vo_rl.encoder.model import read_encoder_meta
     from vo_rl.rl.policy import DeterministicActor
-    from vo_rl.streams.splits import resolve_split
     from vo_rl.rl.train import train
+    from vo_rl.streams.splits import resolve_split
 
     store = make_fixture_store(tmp_path / "data", exposure_ms=100.0, noise_sigma=0.2)
     embed_store(store, encoder_dir, show_progress=False)
@@ -216,3 +217,70 @@ def test_short_training_beats_uniformly_random_actions(tmp_path, encoder_dir):
     assert set(mine_per) == set(rand_per) == {"nominal", "blur", "blur_noise"}
     for regime in mine_per:
         assert mine_per[regime] - rand_per[regime] >= 0.4, regime
+
+
+@pytest.mark.slow
+def test_resume_edge_cases_end_in_one_line_or_a_correct_run(fixture_store, encoder_dir, tmp_path):
+    from vo_rl.rl.train import checkpoints, train
+
+    cfg = load_train_config(_tiny_config(tmp_path, vec_env="dummy"), "tiny",
+                            {"total_steps": 384, "encoder": encoder_dir})
+    notes: list[str] = []
+    run = tmp_path / "runs" / "r"
+    # --resume on an empty run directory: said, then a fresh start
+    train([fixture_store], cfg, run, resume=True, progress=False, notice=notes.append)
+    assert any("found no checkpoint" in n and "starting fresh" in n for n in notes)
+    assert json.loads((run / "final.json").read_text())["num_timesteps"] == 384
+    ck = checkpoints(run)
+    assert len(ck) >= 2
+    # a truncated newest checkpoint: the previous one is used, with a warning
+    newest, previous = ck[0], ck[1]
+    newest.write_bytes(newest.read_bytes()[:1000])
+    (run / "final.json").unlink()
+    notes.clear()
+    more = load_train_config(_tiny_config(tmp_path, vec_env="dummy"), "tiny",
+                             {"total_steps": 512, "encoder": encoder_dir})
+    train([fixture_store], more, run, resume=True, progress=False, notice=notes.append)
+    assert any(newest.name in n and f"falling back to {previous.name}" in n for n in notes), notes
+    resumes = json.loads((run / "run.json").read_text())["resumes"]
+    assert resumes[-1]["checkpoint"] == previous.name
+    assert load_run(run)[0].num_timesteps == 512
+    # other stores, or a total below the newest checkpoint: refused before any work
+    (run / "final.json").unlink()
+    copy = tmp_path / "copy.zarr"
+    shutil.copytree(fixture_store, copy)
+    with pytest.raises(UserError, match="other --data"):
+        train([str(copy)], more, run, resume=True, progress=False)
+    with pytest.raises(UserError, match="the same store"):
+        train([fixture_store, str(Path(fixture_store).parent / "." / Path(fixture_store).name)], more, run,
+              resume=True, progress=False)
+    less = load_train_config(_tiny_config(tmp_path, vec_env="dummy"), "tiny",
+                             {"total_steps": 128, "encoder": encoder_dir})
+    with pytest.raises(UserError, match="past total_steps = 128"):
+        train([fixture_store], less, run, resume=True, progress=False)
+    # a truncated model.zip: one line naming it
+    (run / "final.json").write_text(json.dumps({"num_timesteps": 512}))
+    (run / "model.zip").write_bytes((run / "model.zip").read_bytes()[:500])
+    with pytest.raises(UserError, match="model.zip: unreadable SB3 model"):
+        load_run(run)
+
+
+def test_output_paths_are_checked_before_any_work(tmp_path, encoder_dir):
+    from vo_rl.rl.train import train
+
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    cfg = load_train_config(CONFIG, overrides={"encoder": encoder_dir})
+    with pytest.raises(UserError, match="is a file; expected a directory"):
+        train(["/nonexistent.zarr"], cfg, afile, progress=False)   # before the store is even opened
+    with pytest.raises(UserError, match="afile is a file"):
+        train(["/nonexistent.zarr"], cfg, afile / "run", progress=False)
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        if not os.access(ro, os.W_OK):  # root may write anywhere: nothing to test then
+            with pytest.raises(UserError, match="not writable"):
+                train(["/nonexistent.zarr"], cfg, ro / "run", progress=False)
+    finally:
+        ro.chmod(0o700)

@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from factories.coded_store import code as _code
+from factories.coded_store import make_coded_store
 
 from vo_data.errors import UserError
 from vo_data.regimes import Regime
 from vo_rl.streams.loader import LoaderConfig, RegimeStream
 from vo_rl.streams.schedule import ScheduleConfig, regime_per_frame, sample_segments, switch_probabilities
 from vo_rl.streams.splits import SplitConfig, resolve_split
-
-from factories.coded_store import code as _code, make_coded_store
 
 REGIMES = (Regime.NOMINAL, Regime.BLUR, Regime.BLUR_NOISE)
 P = np.array([0.4, 0.3, 0.3])
