@@ -21,3 +21,21 @@ pretrain:
   splits:
     train: ["DemoTrain/*"]
     test: ["DemoTest/*"]
+
+# The demo pipeline itself (pipelines/demo.py): fixture scenes, rates, baselines, outputs.
+pipeline:
+  size: 128                    # px, square fixture frames
+  frames: 60                   # per trajectory, at 10 Hz
+  seed: 0                      # training scenes; the test scenes use seed + 1
+  train_trajectories: 2        # DemoTrain/Data_easy/P000..
+  test_trajectories: 1         # DemoTest/Data_easy/P000
+  rates_hz: [10, 20, 40]
+  track_trajectory: DemoTest/Data_easy/P000   # `vo-rl track` at OpenVINS parameters, 20 Hz
+  pso: {budget: 24, particles: 6}
+  s: [1, 3]
+  workers: 2
+  data_dir: data/demo
+  encoder_dir: runs/demo/encoder
+  run_dir: runs/demo/rl
+  results_dir: results/demo
+

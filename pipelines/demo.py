@@ -17,75 +17,77 @@ from pathlib import Path
 from rich.console import Console
 from rich.rule import Rule
 
+from vo_data.config import read_yaml_mapping
+
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
-DEMO = Path("data/demo")
-RAW = DEMO / "raw"
-SIZE = 128
-FRAMES = 60
-SEED = 0
-RATES = (10, 20, 40)
-TEST_TRAJ = "DemoTest/Data_easy/P000"
 CONFIG = "configs/demo.yaml"
-ENCODER = "runs/demo/encoder"
-RUN = "runs/demo/rl"
-PSO = "results/demo/pso.yaml"
-RESULTS = "results/demo"
 
 
-def store(rate_hz: int) -> Path:
-    return DEMO / f"store_{rate_hz}hz.zarr"
+def settings() -> dict:
+    """The ``pipeline:`` section of configs/demo.yaml (the one place the demo's constants live)."""
+    return read_yaml_mapping(ROOT / CONFIG)["pipeline"]
 
 
-def steps() -> list[tuple[str, list[str]]]:
+def store(p: dict, rate_hz: int) -> Path:
+    return Path(p["data_dir"]) / f"store_{rate_hz}hz.zarr"
+
+
+def steps(p: dict | None = None) -> list[tuple[str, list[str]]]:
     """The demo as (title, argv) pairs, in order."""
-    s10 = str(store(10))
-    stores = [str(store(r)) for r in RATES]
+    p = p or settings()
+    rates, seed, workers = list(p["rates_hz"]), int(p["seed"]), str(p["workers"])
+    raw = str(Path(p["data_dir"]) / "raw")
+    s10 = str(store(p, 10))
+    stores = [str(store(p, r)) for r in rates]
     data = [a for st in stores for a in ("--data", st)]
+    synth = ["--frames", str(p["frames"]), "--size", str(p["size"]), "--rate-hz", "10"]
+    enc, run, results = p["encoder_dir"], p["run_dir"], p["results_dir"]
+    pso = f"{results}/pso.yaml"
     return [
         ("Fixture scenes in the TartanAirV2 layout (training environment)",
-         ["vo-data", "synth", str(RAW), "--env", "DemoTrain", "--trajectories", "2",
-          "--frames", str(FRAMES), "--size", str(SIZE), "--rate-hz", "10", "--seed", str(SEED)]),
+         ["vo-data", "synth", raw, "--env", "DemoTrain", "--trajectories", str(p["train_trajectories"]),
+          *synth, "--seed", str(seed)]),
         ("Fixture scenes (unseen test environment)",
-         ["vo-data", "synth", str(RAW), "--env", "DemoTest", "--trajectories", "1",
-          "--frames", str(FRAMES), "--size", str(SIZE), "--rate-hz", "10", "--seed", str(SEED + 1)]),
+         ["vo-data", "synth", raw, "--env", "DemoTest", "--trajectories", str(p["test_trajectories"]),
+          *synth, "--seed", str(seed + 1)]),
         ("Ingest raw trajectories into a chunked Zarr store (10 Hz)",
-         ["vo-data", "convert", str(RAW), s10, "--workers", "2"]),
+         ["vo-data", "convert", raw, s10, "--workers", workers]),
         ("Store summary", ["vo-data", "info", s10]),
         *[(f"Re-render at {r} Hz (spline/slerp poses, depth warp of both neighbours, blend)",
-           ["vo-data", "upsample", s10, str(store(r)), "--rate-hz", str(r), "--workers", "2"])
-          for r in (20, 40)],
+           ["vo-data", "upsample", s10, str(store(p, r)), "--rate-hz", str(r), "--workers", workers])
+          for r in rates if r != 10],
         *[(f"Regime streams nominal / blur / blur_noise at {r} Hz",
-           ["vo-data", "augment", str(store(r)), "--regime", "all", "--seed", str(SEED), "--workers", "2"])
-          for r in RATES],
+           ["vo-data", "augment", str(store(p, r)), "--regime", "all", "--seed", str(seed), "--workers", workers])
+          for r in rates],
         *[(f"Frontend at fixed OpenVINS parameters, {regime} regime, 20 Hz",
-           ["vo-rl", "track", str(store(20)), "--trajectory", TEST_TRAJ, "--regime", regime,
+           ["vo-rl", "track", str(store(p, 20)), "--trajectory", p["track_trajectory"], "--regime", regime,
             "--fast-threshold", "20", "--patch-size", "15", "--ransac-px", "2.0"])
           for regime in ("nominal", "blur", "blur_noise")],
         ("Pretrain the image encoder (SAC on the surrogate contextual bandit), then freeze it",
-         ["vo-rl", "pretrain-encoder", *stores, "--out", ENCODER, "--config", CONFIG]),
+         ["vo-rl", "pretrain-encoder", *stores, "--out", enc, "--config", CONFIG]),
         *[(f"Cache frozen-encoder embeddings of every frame and regime at {r} Hz",
-           ["vo-rl", "embed", str(store(r)), "--encoder", ENCODER]) for r in RATES],
+           ["vo-rl", "embed", str(store(p, r)), "--encoder", enc]) for r in rates],
         ("Train the adaptive policy with PPO (privileged critic), short demo run",
-         ["vo-rl", "train", *data, "--config", CONFIG, "--out", RUN, "--encoder", ENCODER,
-          "--resume"]),
+         ["vo-rl", "train", *data, "--config", CONFIG, "--out", run, "--encoder", enc, "--resume"]),
         ("PSO baseline: one static parameter set optimised on the training split",
-         ["vo-rl", "pso", *data, "--split", "train", "--config", CONFIG, "--out", PSO,
-          "--budget", "24", "--particles", "6", "--workers", "2"]),
+         ["vo-rl", "pso", *data, "--split", "train", "--config", CONFIG, "--out", pso,
+          "--budget", str(p["pso"]["budget"]), "--particles", str(p["pso"]["particles"]), "--workers", workers]),
         ("Evaluate RL vs PSO vs OpenVINS defaults on the unseen test split",
-         ["vo-rl", "evaluate", *data, "--split", "test", "--policy", RUN, "--policy", PSO,
-          "--policy", "static:openvins", "--rates", *map(str, RATES), "--s", "1", "3",
-          "--config", CONFIG, "--out", RESULTS, "--workers", "2"]),
+         ["vo-rl", "evaluate", *data, "--split", "test", "--policy", run, "--policy", pso,
+          "--policy", "static:openvins", "--rates", *map(str, rates), "--s", *map(str, p["s"]),
+          "--config", CONFIG, "--out", results, "--workers", workers]),
     ]
 
 
 def main() -> int:
     console = Console()
     os.chdir(ROOT)
-    DEMO.mkdir(parents=True, exist_ok=True)
+    p = settings()
+    Path(p["data_dir"]).mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, PATH=f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}")
     t_start = time.perf_counter()
-    all_steps = steps()
+    all_steps = steps(p)
     for i, (title, argv) in enumerate(all_steps, 1):
         console.print(Rule(f"[bold]{i}/{len(all_steps)}  {title}"))
         console.print(f"[dim]$ {shlex.join(argv)}[/dim]")
