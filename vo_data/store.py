@@ -35,26 +35,43 @@ Rules the functions enforce:
   same keys and concurrent writers never share a chunk.
 - Consolidated metadata (:func:`consolidate`) is a read-side cache: opening a store for writing
   drops it first, so a store that carries it is never stale; readers use it when present.
+- Integrity (schema 2): every chunk ends in a crc32c checksum of its compressed bytes (zarr v3's
+  ``crc32c`` codec after the compressor, :data:`CHECKSUM`), and every chunk of an array is stored,
+  all-zero ones included. Readers go through :class:`ChunkReader` or :func:`read_frames`, which
+  turn a missing chunk (never zeros) or one that fails to decode (checksum mismatch, corrupt
+  compressed data) into an :class:`IntegrityError`: one line naming the store, the array and the
+  chunk. Schema 1 stores (no checksums) still read; a rotten chunk there is caught only where its
+  codec fails. ``vo-data validate`` decodes every chunk (docs/store.md).
+- One writer per store: the stages hold :func:`writer_lock` (an OS-released ``flock`` on
+  ``STORE/.vo-adapt.lock``, :mod:`vo_data.lock`) for the whole run; a second writer is refused
+  with one line naming the holder. URL stores (``s3://`` ...) cannot be locked.
 
 STORE is a local path or any URL zarr accepts (fsspec: ``s3://``, ``gs://``, ``memory://`` ...).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import warnings
+from concurrent.futures import Future, Executor
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any, Iterable, Iterator, Mapping
 
 import numpy as np
 import zarr
 import zarr.codecs as zc
 import zarr.errors
+from zarr.core.sync import sync
 
-from vo_data import __version__
+from vo_data import __version__, lock
 from vo_data.errors import UserError
 
-SCHEMA_VERSION = 1
+#: 2: every chunk carries a crc32c checksum (:data:`CHECKSUM`). 1: no checksums (still read).
+SCHEMA_VERSION = 2
+READABLE_SCHEMAS = (1, 2)
+#: The checksum codec every array of a schema 2 store ends its codec chain with.
+CHECKSUM = zc.Crc32cCodec()
 STORE_FORMAT = "vo-adapt"
 PRODUCER = f"vo-adapt {__version__}"
 
@@ -106,13 +123,21 @@ def base_arrays(frames: int, height: int, width: int) -> dict[str, tuple[tuple[i
 
 
 def codecs_for(name: str, dtype: np.dtype) -> tuple[Any, ...]:
-    """The compressors an array called ``name`` (maybe nested, ``images/blur``) gets."""
+    """The compressors an array called ``name`` (maybe nested, ``images/blur``) gets, followed by
+    the :data:`CHECKSUM` codec (a crc32c of the compressed bytes, checked on every read)."""
     head = name.split("/")[0]
     if name in CODECS:
-        return CODECS[name]
-    if head in CODECS:
-        return CODECS[head]
-    return _FALLBACK_FLOAT if np.dtype(dtype).kind == "f" else _FALLBACK_INT
+        chain = CODECS[name]
+    elif head in CODECS:
+        chain = CODECS[head]
+    else:
+        chain = _FALLBACK_FLOAT if np.dtype(dtype).kind == "f" else _FALLBACK_INT
+    return tuple(chain) + (CHECKSUM,)
+
+
+def has_checksum(arr: zarr.Array) -> bool:
+    """True when the array's codec chain ends in the crc32c checksum."""
+    return any(isinstance(c, zc.Crc32cCodec) for c in arr.compressors)
 
 
 def time_chunk(name: str, shape: tuple[int, ...], chunk_frames: int) -> int:
@@ -136,17 +161,53 @@ def _check_schema(root: zarr.Group, url: str) -> None:
         raise UserError(f"{url}: a zarr group but not a vo-adapt store (no format/schema_version attrs); "
                         f"expected a store written by `vo-data convert` (schema_version {SCHEMA_VERSION})")
     version = attrs["schema_version"]
-    if version != SCHEMA_VERSION:
+    if version not in READABLE_SCHEMAS:
         raise UserError(f"{url}: store has schema_version {version!r} (producer "
-                        f"{attrs.get('producer', '?')!r}); expected schema_version {SCHEMA_VERSION} "
-                        f"({PRODUCER}); convert the raw data again with this version")
+                        f"{attrs.get('producer', '?')!r}); expected schema_version "
+                        f"{' or '.join(map(str, READABLE_SCHEMAS))} ({PRODUCER}); convert the raw data "
+                        "again with this version")
 
 
-def _local_path(url: str) -> Path | None:
-    """The filesystem path of a local store (plain path or file:// URL), else None."""
-    if url.startswith("file://"):
-        return Path(url[len("file://"):])
-    return None if "://" in url else Path(url)
+def schema_version(root: zarr.Group) -> int:
+    """The store's schema_version attr (1: no checksums, 2: crc32c on every chunk)."""
+    return int(root.attrs.get("schema_version", 0))
+
+
+_local_path = lock.local_path
+# the lock file inside a store folder is not a zarr node: zarr's listings warn about it otherwise
+_LOCK_WARNING = r"Object at \.vo-adapt\.lock is not recognized"
+warnings.filterwarnings("ignore", message=_LOCK_WARNING)
+
+
+def _check_url(url: str) -> None:
+    """One line for a URL zarr cannot open: an unknown scheme, or a bad file:// URL."""
+    if url.startswith("file://") and not url.startswith("file:///"):
+        raise UserError(f"{url}: a file:// URL needs an absolute path (file:///abs/path.zarr); "
+                        "expected file:///..., or a plain path")
+    if "://" in url and not url.startswith("file://"):
+        import fsspec
+
+        scheme = url.split("://", 1)[0]
+        if scheme not in fsspec.available_protocols():
+            raise UserError(f"{url}: unknown URL scheme {scheme!r}; expected a local path or one of "
+                            "file://, memory://, s3://, gs://, ... (an fsspec protocol)")
+        try:
+            fsspec.get_filesystem_class(scheme)
+        except (ImportError, ValueError) as e:
+            raise UserError(f"{url}: the {scheme}:// file system is not usable here "
+                            f"({' '.join(str(e).split())[:120]}); expected a local path or an "
+                            "installed fsspec protocol") from None
+
+
+@contextlib.contextmanager
+def writer_lock(url: str | Path) -> Iterator[lock.Holder]:
+    """The exclusive writer lock of the store at ``url`` (see :mod:`vo_data.lock`), held for the
+    ``with`` block: every stage that writes a store takes it before its first write. A local
+    store's folder is created; URL stores other than file:// are not locked."""
+    url = str(url)
+    _check_url(url)
+    with lock.writer_lock(url, "store") as holder:
+        yield holder
 
 
 def _read_root(url: str, consolidated: bool | None = None) -> zarr.Group:
@@ -176,6 +237,7 @@ def open_store(url: str | Path, mode: str = "r", consolidated: bool | None = Non
     url = str(url)
     if mode not in ("r", "r+"):
         raise ValueError(f"mode must be 'r' or 'r+', got {mode!r}")
+    _check_url(url)
     root = _read_root(url, consolidated if mode == "r" else None)
     _check_schema(root, url)
     if mode == "r":
@@ -195,21 +257,29 @@ def create_store(url: str | Path) -> zarr.Group:
             a file, a non-empty folder) or a store of another schema_version.
     """
     url = str(url)
+    _check_url(url)
+    local = _local_path(url)
+    if local is not None:
+        lock.check_output_dir(local, "store", create=False)
     try:
         existing = _open_group(url, "r", None)
     except (FileNotFoundError, zarr.errors.NodeNotFoundError, zarr.errors.ContainsArrayError):
         existing = None
-        local = _local_path(url)
         if local is not None and local.is_file():
             raise UserError(f"{url}: is a file; expected a folder for a new zarr store") from None
-        if local is not None and local.is_dir() and any(local.iterdir()):
+        if local is not None and local.is_dir() and any(p.name != lock.LOCK_NAME for p in local.iterdir()):
             raise UserError(f"{url}: folder exists, is not empty and is not a zarr store; expected "
                             "a new path or an existing vo-adapt store") from None
+    except PermissionError as e:
+        raise UserError(f"{url}: cannot read ({e.strerror}); expected a readable store folder") from None
     if existing is not None:
         _check_schema(existing, url)
         return open_store(url, "r+")
+    # the folder is new or holds only the writer lock (taken before creating the store): "a"
+    # creates the group there; never "w", which would delete whatever is there
+    mode = "a" if local is not None and local.is_dir() else "w-"
     try:
-        root = _open_group(url, "w-", None)  # never "w": it would delete whatever is there
+        root = _open_group(url, mode, None)
     except FileExistsError:
         raise UserError(f"{url}: holds data but no zarr group; expected a new location or an existing "
                         "vo-adapt store") from None
@@ -239,7 +309,10 @@ def list_trajectories(root: zarr.Group, complete_only: bool = True) -> list[str]
     only those whose ``complete`` is true.
     """
     keys = []
-    for env_name, env in root.groups():
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=_LOCK_WARNING)
+        envs = list(root.groups())
+    for env_name, env in envs:
         for diff_name, diff in env.groups():
             for name, g in diff.groups():
                 if "complete" in g.attrs and (not complete_only or is_complete(g)):
@@ -421,3 +494,148 @@ def iter_chunk_ranges(frames: int, chunk_frames: int) -> Iterable[tuple[int, int
     """(start, stop) of consecutive blocks of ``chunk_frames`` frames covering 0..frames."""
     for s in range(0, frames, chunk_frames):
         yield s, min(s + chunk_frames, frames)
+
+
+# ----------------------------------------------------------------------------- checked reads
+class IntegrityError(UserError):
+    """A chunk of a store is missing or does not decode: one line naming store, array and chunk."""
+
+
+def store_name(arr: zarr.Array) -> str:
+    """The store an array lives in, for messages (``file:///data/s.zarr``, ``s3://b/s.zarr``)."""
+    return str(arr.store)
+
+
+def chunk_key(arr: zarr.Array, k: int) -> str:
+    """The store key of chunk ``k`` along time of ``arr`` (``<array path>/c/k/0/0``)."""
+    coords = (int(k),) + (0,) * (arr.ndim - 1)
+    return f"{arr.path}/{arr.metadata.encode_chunk_key(coords)}"
+
+
+def chunk_present(arr: zarr.Array, k: int) -> bool:
+    """True when chunk ``k`` of ``arr`` is stored (one existence check, no read)."""
+    return bool(sync(arr.store.exists(chunk_key(arr, k))))
+
+
+def _short(e: BaseException) -> str:
+    text = " ".join(str(e).split())
+    if "checksum do not match" in text:
+        text = "crc32c checksum mismatch"
+    return f"{type(e).__name__}: {text[:140]}" if text else type(e).__name__
+
+
+def missing_chunk_error(arr: zarr.Array, k: int) -> IntegrityError:
+    return IntegrityError(
+        f"{store_name(arr)}: array {arr.path}: chunk {k} ({chunk_key(arr, k)}) is missing; expected "
+        "every chunk of a complete array stored (the store is damaged: run `vo-data validate` and "
+        "rebuild it with the stage that wrote this array)")
+
+
+def decode_error(arr: zarr.Array, k: int, e: BaseException) -> IntegrityError:
+    return IntegrityError(
+        f"{store_name(arr)}: array {arr.path}: chunk {k} ({chunk_key(arr, k)}) cannot be decoded "
+        f"({_short(e)}); expected intact chunks (the store is damaged: run `vo-data validate` and "
+        "rebuild it with the stage that wrote this array)")
+
+
+def read_chunk(arr: zarr.Array, k: int) -> np.ndarray:
+    """Chunk ``k`` along time of ``arr`` as an array (frames ``k*c .. min((k+1)*c, T)``).
+
+    Raises:
+        IntegrityError: the chunk is missing or fails to decode (checksum, codec or read error).
+    """
+    c, n = int(arr.chunks[0]), int(arr.shape[0])
+    lo = int(k) * c
+    if not 0 <= lo < max(n, 1):
+        raise IndexError(f"{arr.path}: chunk {k} out of range")
+    if n == 0:
+        return np.asarray(arr[0:0])
+    if not chunk_present(arr, k):
+        raise missing_chunk_error(arr, k)
+    try:
+        return np.asarray(arr[lo:min(lo + c, n)])
+    except MemoryError:
+        raise
+    except Exception as e:
+        raise decode_error(arr, k, e) from None
+
+
+def read_frames(arr: zarr.Array, start: int = 0, stop: int | None = None) -> np.ndarray:
+    """Frames ``start .. stop`` (default: all) of ``arr``, every chunk they touch checked.
+
+    Use for small per-frame records (stamps, poses) and blocks; :class:`ChunkReader` for frame by
+    frame access. Raises :class:`IntegrityError` as :func:`read_chunk` does.
+    """
+    n = int(arr.shape[0]) if arr.ndim else 0
+    if arr.ndim == 0:
+        return np.asarray(arr[()])
+    stop = n if stop is None else min(int(stop), n)
+    start = max(int(start), 0)
+    if stop <= start:
+        return np.asarray(arr[start:start])
+    c = int(arr.chunks[0])
+    for k in range(start // c, (stop - 1) // c + 1):
+        if not chunk_present(arr, k):
+            raise missing_chunk_error(arr, k)
+    try:
+        return np.asarray(arr[start:stop])
+    except MemoryError:
+        raise
+    except Exception as e:  # find the chunk that failed (the error path only)
+        for k in range(start // c, (stop - 1) // c + 1):
+            read_chunk(arr, k)
+        raise decode_error(arr, start // c, e) from None
+
+
+class ChunkReader:
+    """Row access along axis 0 (time) of one zarr array, a whole chunk at a time, with prefetch
+    and integrity checks (every chunk read through :func:`read_chunk`).
+
+    Keeps at most the current chunk and the ones requested ahead; rows are views of the chunk.
+    ``request(k)`` starts reading chunk ``k`` on ``executor`` (a ``concurrent.futures``
+    executor; None: no prefetch, reads happen in ``row``). A missing or undecodable chunk raises
+    :class:`IntegrityError` from ``row`` (also when it was prefetched).
+    """
+
+    def __init__(self, array: Any, executor: Executor | None = None) -> None:
+        self._array = array
+        self._executor = executor
+        self.n_rows = int(array.shape[0])
+        self.chunk_len = int(array.chunks[0])
+        self.n_chunks = -(-self.n_rows // self.chunk_len)
+        self._chunks: dict[int, np.ndarray | Future] = {}
+
+    def _load(self, k: int) -> np.ndarray:
+        return read_chunk(self._array, k)
+
+    def chunk_of(self, row: int) -> int:
+        """The chunk holding row ``row``."""
+        return row // self.chunk_len
+
+    def request(self, k: int) -> None:
+        """Start reading chunk k in the background (no-op if cached, out of range or no executor)."""
+        if self._executor is not None and 0 <= k < self.n_chunks and k not in self._chunks:
+            self._chunks[k] = self._executor.submit(self._load, k)
+
+    def row(self, i: int) -> np.ndarray:
+        """Row i (a view of its chunk); drops chunks before i's."""
+        if not 0 <= i < self.n_rows:
+            raise IndexError(f"row {i} out of range [0, {self.n_rows})")
+        k = i // self.chunk_len
+        for old in [c for c in self._chunks if c < k]:
+            del self._chunks[old]
+        chunk = self._chunks.get(k)
+        if chunk is None:
+            chunk = self._load(k)
+        elif isinstance(chunk, Future):
+            chunk = chunk.result()
+        self._chunks[k] = chunk
+        return chunk[i - k * self.chunk_len]
+
+    def __call__(self, i: int) -> np.ndarray:
+        """``row(i)``: a reader is a frame function ``i -> frame``."""
+        return self.row(i)
+
+    def cached_chunks(self) -> list[int]:
+        """Indices of chunks held or in flight (for tests)."""
+        return sorted(self._chunks)

@@ -13,6 +13,7 @@ import pytest
 
 from conftest import sigkill_when
 from vo_data import store
+from vo_data.errors import UserError
 from vo_data.regimes import Regime
 from vo_data.stages import augment as aug
 from vo_data.stages.augment import AugmentConfig, augment
@@ -147,8 +148,8 @@ def test_rerun_skips_other_parameters_refused_unless_forced(tmp_path):
     augment(url, AugmentConfig(), show_progress=False)
     before = _streams(url)
     assert augment(url, AugmentConfig(), show_progress=False).count("skipped") == 1
-    report = augment(url, AugmentConfig(exposure_ms=5.0), show_progress=False)
-    assert report.count("failed") == 1 and "--force" in report.failures[0].error
+    with pytest.raises(UserError, match="already built with .*pass --force"):  # before any write
+        augment(url, AugmentConfig(exposure_ms=5.0), show_progress=False)
     assert np.array_equal(_streams(url)["Env/Data_easy/P000"]["blur"], before["Env/Data_easy/P000"]["blur"])
     # nominal does not depend on the exposure: only blur and blur_noise are rebuilt
     report = augment(url, AugmentConfig(exposure_ms=5.0), force=True, show_progress=False)

@@ -203,9 +203,9 @@ def test_open_errors_name_the_store(tmp_path):
 def test_other_schema_version_refused(tmp_path):
     url = str(tmp_path / "s.zarr")
     store.create_store(url)
-    zarr.open_group(url, mode="r+").attrs["schema_version"] = 2
+    zarr.open_group(url, mode="r+").attrs["schema_version"] = 3
     for fn in (lambda: store.open_store(url), lambda: store.open_store(url, "r+"), lambda: store.create_store(url)):
-        with pytest.raises(UserError, match=rf"{url}: store has schema_version 2 .*expected schema_version 1"):
+        with pytest.raises(UserError, match=rf"{url}: store has schema_version 3 .*expected schema_version 1 or 2"):
             fn()
 
 
@@ -217,7 +217,7 @@ def test_trajectory_group_unknown_key(tmp_path):
 
 
 def test_codecs_are_named_per_array():
-    assert store.codecs_for("rgb", np.uint8) == store.CODECS["rgb"]
-    assert store.codecs_for("images/blur", np.uint8) == store.CODECS["images"]
-    assert store.codecs_for("embed/x/nominal", np.float32) == store.CODECS["embed"]
+    assert store.codecs_for("rgb", np.uint8) == store.CODECS["rgb"] + (store.CHECKSUM,)
+    assert store.codecs_for("images/blur", np.uint8) == store.CODECS["images"] + (store.CHECKSUM,)
+    assert store.codecs_for("embed/x/nominal", np.float32) == store.CODECS["embed"] + (store.CHECKSUM,)
     assert store.codecs_for("valid", np.bool_)  # falls back by dtype

@@ -15,6 +15,7 @@ import zarr
 from conftest import run_vo_data, sigkill_when, tree_bytes
 from vo_data import geometry as g
 from vo_data import render, store
+from vo_data.errors import UserError
 from vo_data.stages.upsample import UpsampleConfig, stage_config, upsample
 
 VO_DATA = str(Path(sys.executable).with_name("vo-data"))
@@ -106,8 +107,8 @@ def test_store_40hz_equals_in_memory_render_and_records_provenance(tmp_path):
     assert grp["rgb"].chunks[0] == 3  # the source's chunking
     # a rerun skips it; other options on the same OUT are refused
     assert upsample(src, out, UpsampleConfig(rate_hz=40.0), show_progress=False).count("skipped") == 1
-    clash = upsample(src, out, UpsampleConfig(rate_hz=30.0), show_progress=False)
-    assert clash.count("failed") == 1 and "already upsampled" in clash.failures[0].error
+    with pytest.raises(UserError, match="already upsampled"):  # refused before any write
+        upsample(src, out, UpsampleConfig(rate_hz=30.0), show_progress=False)
 
 
 def test_non_integer_rate(tmp_path):
@@ -233,7 +234,7 @@ def test_other_schema_version_and_other_bad_stores(tmp_path, monkeypatch, capsys
     zarr.open_group(src, mode="r+").update_attributes({"schema_version": 99})
     code, _, err = run_vo_data(monkeypatch, capsys, "upsample", src, tmp_path / "out.zarr")
     assert code == 2
-    _one_error_line(err, "schema_version 99", "expected schema_version 1")
+    _one_error_line(err, "schema_version 99", "expected schema_version 1 or 2")
     code, _, err = run_vo_data(monkeypatch, capsys, "upsample", tmp_path / "nope.zarr", tmp_path / "out.zarr")
     assert code == 2
     _one_error_line(err, "store not found")

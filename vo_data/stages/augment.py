@@ -184,13 +184,16 @@ def _plan(group, task: AugmentTask) -> list[Regime]:
     todo = []
     for regime in task.config.regimes:
         params = stream_params(regime, task.config)
-        if store.is_array_complete(group, regime.array_path):
-            have = {k: v for k, v in group[regime.array_path].attrs.asdict().items() if k != "complete"}
-            if have == params:
+        path = regime.array_path
+        if path in group:
+            have = {k: v for k, v in group[path].attrs.asdict().items() if k != "complete"}
+            complete = store.is_array_complete(group, path)
+            if complete and have == params:
                 continue
-            if not task.force:
-                raise UserError(f"{task.store_url}/{task.key}/{regime.array_path}: already built with "
-                                f"{have}; expected {params}; pass --force to rebuild it")
+            if have != params and not task.force:  # an unfinished one too: never mix two runs' frames
+                state = "already built" if complete else "partly built (an interrupted run)"
+                raise UserError(f"{task.store_url}/{task.key}/{path}: {state} with {have}; expected "
+                                f"{params}; pass --force to rebuild it")
         todo.append(regime)
     return todo
 
@@ -229,10 +232,10 @@ def _build(group, task: AugmentTask, todo: list[Regime], progress: Callable[[int
                                  chunk_frames=chunk) for r in todo}
     need_flow = any(r.needs_blur for r in todo)
     for start, stop in store.iter_chunk_ranges(t, chunk):
-        rgb = np.asarray(rgb_arr[start:stop])
+        rgb = store.read_frames(rgb_arr, start, stop)
         f0, f1 = max(start - 1, 0), min(stop, t - 1)  # flows i-1 and i for every frame of the block
         if need_flow and f1 > f0:
-            flows, masks = np.asarray(flow_arr[f0:f1]), np.asarray(mask_arr[f0:f1])
+            flows, masks = store.read_frames(flow_arr, f0, f1), store.read_frames(mask_arr, f0, f1)
         else:
             flows, masks = np.zeros((0, h, w, 2), np.float32), np.zeros((0, h, w), np.uint8)
         block = augment_frames(rgb, flows, masks, f0, range(start, stop), t, rate_hz, task.key, block_cfg)
@@ -257,13 +260,17 @@ def augment(store_url: str | Path, config: AugmentConfig = AugmentConfig(), *, f
         UserError: ``store_url`` is not a store, or it has no complete trajectory.
     """
     url = resolve_url(str(store_url), workers, scheduler)
-    root = store.open_store(url, "r+")  # also drops stale consolidated metadata before any worker writes
-    keys = store.list_trajectories(root)
-    if not keys:
-        raise UserError(f"{store_url}: no complete trajectory; expected a store written by "
-                        "`vo-data convert` or `vo-data upsample`")
-    totals = [int(root[k]["rgb"].shape[0]) for k in keys]
-    serial = runs_serially(workers, scheduler, len(keys))
-    tasks = [AugmentTask(k, url, config, force, single_thread=not serial) for k in keys]
-    return run_stage(augment_trajectory, tasks, totals, stage=STAGE, done=DONE, store_url=url,
-                     workers=workers, scheduler=scheduler, show_progress=show_progress)
+    store.open_store(url, "r")  # no store there: say so before creating a lock folder
+    with store.writer_lock(url):  # one writer per store, held until the last write
+        root = store.open_store(url, "r+")  # also drops stale consolidated metadata before any worker writes
+        keys = store.list_trajectories(root)
+        if not keys:
+            raise UserError(f"{store_url}: no complete trajectory; expected a store written by "
+                            "`vo-data convert` or `vo-data upsample`")
+        serial = runs_serially(workers, scheduler, len(keys))
+        tasks = [AugmentTask(k, url, config, force, single_thread=not serial) for k in keys]
+        for task in tasks:  # a parameter clash anywhere is refused before anything is written
+            _plan(root[task.key], task)
+        totals = [int(root[k]["rgb"].shape[0]) for k in keys]
+        return run_stage(augment_trajectory, tasks, totals, stage=STAGE, done=DONE, store_url=url,
+                         workers=workers, scheduler=scheduler, show_progress=show_progress)

@@ -225,15 +225,19 @@ def convert(raw_root: str | Path, store_url: str | Path, config: ConvertConfig =
     """
     url = resolve_url(str(store_url), workers, scheduler)
     trajs = discover_trajectories(Path(raw_root), camera=config.camera, validate=False)
-    root = store.create_store(url)  # also drops stale consolidated metadata before any worker writes
-    store.require_parents(root, [t.key for t in trajs])
-    tasks = [ConvertTask(t, url, config) for t in trajs]
-    # Frame totals for the bar come from the RGB folders (missing folders count 0 and fail later).
-    totals = []
-    for t in trajs:
-        try:
-            totals.append(t.frame_count())
-        except UserError:
-            totals.append(0)
-    return run_stage(convert_trajectory, tasks, totals, stage=STAGE, done=DONE, store_url=url,
-                     workers=workers, scheduler=scheduler, show_progress=show_progress)
+    with store.writer_lock(url):  # one writer per store, held until the last write
+        root = store.create_store(url)  # also drops stale consolidated metadata before any worker writes
+        for t in trajs:  # a clash with what the store holds is refused before anything is written
+            finished_frames(root, t.key, STAGE, stage_config(config), f"{url}/{t.key}", DONE,
+                            "use a new store to convert differently")
+        store.require_parents(root, [t.key for t in trajs])
+        tasks = [ConvertTask(t, url, config) for t in trajs]
+        # Frame totals for the bar come from the RGB folders (missing folders count 0 and fail later).
+        totals = []
+        for t in trajs:
+            try:
+                totals.append(t.frame_count())
+            except UserError:
+                totals.append(0)
+        return run_stage(convert_trajectory, tasks, totals, stage=STAGE, done=DONE, store_url=url,
+                         workers=workers, scheduler=scheduler, show_progress=show_progress)

@@ -86,7 +86,7 @@ class _ChunkReader:
         if c not in self.blocks:
             for old in [b for b in self.blocks if b < c - 1]:
                 del self.blocks[old]
-            self.blocks[c] = np.asarray(self.arr[c * self.chunk:(c + 1) * self.chunk])
+            self.blocks[c] = store.read_chunk(self.arr, c)
         return self.blocks[c][i - c * self.chunk]
 
 
@@ -155,8 +155,8 @@ def _write(src, out_root, task: UpsampleTask, progress: Callable[[int], None] | 
     where = f"{task.in_url}/{task.key}"
     cfg = task.config
     t_src, h, w = (int(s) for s in src["rgb"].shape[:3])
-    stamp_src = np.asarray(src["stamp_s"][:], dtype=np.float64)
-    T_src = np.asarray(src["T_world_cam"][:], dtype=np.float64)
+    stamp_src = np.asarray(store.read_frames(src["stamp_s"]), dtype=np.float64)
+    T_src = np.asarray(store.read_frames(src["T_world_cam"]), dtype=np.float64)
     K = np.asarray(src.attrs["K"], dtype=np.float64)
     try:
         stamp_out, source_index = output_timeline(stamp_src, cfg.rate_hz)
@@ -226,16 +226,20 @@ def upsample(in_url: str | Path, out_url: str | Path, config: UpsampleConfig = U
         g = src_root[k]
         if store.is_complete(g):
             check_rate(config.rate_hz, source_rate(g, f"{in_url}/{k}"), f"{in_url}/{k}")
-    store.create_store(dst_url)  # also drops stale consolidated metadata before any worker writes
-    serial = runs_serially(workers, scheduler, len(keys))
-    tasks = [UpsampleTask(k, src_url, dst_url, config, single_thread=not serial) for k in keys]
-    totals = []
-    for k in keys:
-        g = src_root[k]
-        try:
-            stamps = np.asarray(g["stamp_s"][:], dtype=np.float64)
-            totals.append(int(np.floor((stamps[-1] - stamps[0]) * config.rate_hz + 1e-6)) + 1)
-        except (KeyError, IndexError):
-            totals.append(0)
-    return run_stage(upsample_trajectory, tasks, totals, stage=STAGE, done=DONE, store_url=dst_url,
-                     workers=workers, scheduler=scheduler, show_progress=show_progress)
+    with store.writer_lock(dst_url):  # one writer per OUT store, held until the last write
+        out_root = store.create_store(dst_url)  # also drops stale consolidated metadata first
+        for k in keys:  # a clash with what OUT holds is refused before anything is written
+            finished_frames(out_root, k, STAGE, stage_config(config), f"{dst_url}/{k}", DONE,
+                            "use a new OUT store")
+        serial = runs_serially(workers, scheduler, len(keys))
+        tasks = [UpsampleTask(k, src_url, dst_url, config, single_thread=not serial) for k in keys]
+        totals = []
+        for k in keys:
+            g = src_root[k]
+            try:
+                stamps = np.asarray(g["stamp_s"][:], dtype=np.float64)
+                totals.append(int(np.floor((stamps[-1] - stamps[0]) * config.rate_hz + 1e-6)) + 1)
+            except (KeyError, IndexError):
+                totals.append(0)
+        return run_stage(upsample_trajectory, tasks, totals, stage=STAGE, done=DONE, store_url=dst_url,
+                         workers=workers, scheduler=scheduler, show_progress=show_progress)

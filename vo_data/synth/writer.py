@@ -33,6 +33,7 @@ from vo_data import tartanair as ta
 from vo_data.config import check_range
 from vo_data.errors import UserError
 from vo_data.geometry import FLOW_OVER_THRESHOLD, FLOW_VALID
+from vo_data.lock import writer_lock
 from vo_data.synth.fixture import SYNTH_VERSION, Fixture, fixture
 
 #: Hidden folder of OUT_ROOT holding the parameter records, ``<env>/<difficulty>/<traj>.json``.
@@ -164,7 +165,17 @@ def write_synth(out_root: Path, cfg: SynthConfig, progress: bool = True) -> Synt
     Raises:
         UserError: a trajectory folder exists with other parameters (or without a record, so not
             from synth) and ``cfg.overwrite`` is false; ``out_root`` is a file.
+        LockedError: another `vo-data synth` writes into ``out_root``.
     """
+    out_root = Path(out_root)
+    if out_root.exists() and not out_root.is_dir():
+        raise UserError(f"{out_root}: exists and is not a folder; expected an output folder")
+    # one writer per OUT_ROOT; the lock lives with the records, so OUT_ROOT holds what a download holds
+    with writer_lock(out_root / RECORD_DIR, "raw root's record folder"):
+        return _write_synth(out_root, cfg, progress)
+
+
+def _write_synth(out_root: Path, cfg: SynthConfig, progress: bool) -> SynthReport:
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -175,9 +186,6 @@ def write_synth(out_root: Path, cfg: SynthConfig, progress: bool = True) -> Synt
         TimeRemainingColumn,
     )
 
-    out_root = Path(out_root)
-    if out_root.exists() and not out_root.is_dir():
-        raise UserError(f"{out_root}: exists and is not a folder; expected an output folder")
     base = out_root / cfg.env / cfg.difficulty
     report = SynthReport()
     todo = []

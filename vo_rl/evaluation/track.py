@@ -30,12 +30,12 @@ from vo_data import atomic
 from vo_data import store as vstore
 from vo_data.errors import UserError
 from vo_data.regimes import Regime
+from vo_data.store import ChunkReader
 from vo_rl.frontend import KLTFrontend
 from vo_rl.scoring.record import Frame, frame_record, write_jsonl
 from vo_rl.scoring.reward import RewardConfig
 from vo_rl.scoring.runtime_model import RuntimeModelConfig
 from vo_rl.scoring.summary import summarize
-from vo_rl.streams.loader import ChunkReader
 
 
 def warm_up(frontend: Any, gray: np.ndarray, params: Any) -> None:

@@ -22,7 +22,7 @@ the schedules, so the same seed gives the same frames, regimes and order.
 
 from __future__ import annotations
 
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
@@ -31,6 +31,7 @@ import numpy as np
 from vo_data import store as vstore
 from vo_data.errors import UserError
 from vo_data.regimes import Regime
+from vo_data.store import ChunkReader
 from vo_rl.streams.schedule import ScheduleConfig, Segment, regime_per_frame, sample_segments
 from vo_rl.streams.splits import TrajRef
 
@@ -89,52 +90,6 @@ class LoaderFrame:
 def embed_path(encoder_id: str, regime: Regime) -> str:
     """Path of the embedding cache of one regime inside a trajectory group."""
     return f"{EMBED_GROUP}/{encoder_id}/{regime.value}"
-
-
-class ChunkReader:
-    """Row access along axis 0 of one zarr array, a whole chunk at a time, with prefetch.
-
-    Keeps at most the current chunk and the one being prefetched; rows are views of the chunk.
-    """
-
-    def __init__(self, array: Any, executor: ThreadPoolExecutor | None) -> None:
-        self._array = array
-        self._executor = executor
-        self.n_rows = int(array.shape[0])
-        self.chunk_len = int(array.chunks[0])
-        self.n_chunks = -(-self.n_rows // self.chunk_len)
-        self._chunks: dict[int, np.ndarray | Future] = {}
-
-    def _load(self, k: int) -> np.ndarray:
-        lo = k * self.chunk_len
-        return np.asarray(self._array[lo:min(lo + self.chunk_len, self.n_rows)])
-
-    def chunk_of(self, row: int) -> int:
-        return row // self.chunk_len
-
-    def request(self, k: int) -> None:
-        """Start reading chunk k in the background (no-op if cached, out of range or no executor)."""
-        if self._executor is not None and 0 <= k < self.n_chunks and k not in self._chunks:
-            self._chunks[k] = self._executor.submit(self._load, k)
-
-    def row(self, i: int) -> np.ndarray:
-        """Row i (a view of its chunk); drops chunks before i's."""
-        if not 0 <= i < self.n_rows:
-            raise IndexError(f"row {i} out of range [0, {self.n_rows})")
-        k = i // self.chunk_len
-        for old in [c for c in self._chunks if c < k]:
-            del self._chunks[old]
-        chunk = self._chunks.get(k)
-        if chunk is None:
-            chunk = self._load(k)
-        elif isinstance(chunk, Future):
-            chunk = chunk.result()
-        self._chunks[k] = chunk
-        return chunk[i - k * self.chunk_len]
-
-    def cached_chunks(self) -> list[int]:
-        """Indices of chunks held or in flight (for tests)."""
-        return sorted(self._chunks)
 
 
 @dataclass
