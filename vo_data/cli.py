@@ -19,7 +19,9 @@ def convert(
     raw_root: str = typer.Argument(..., help="Raw TartanAirV2 data: a root of environments, one "
                                    "environment, one Data_* folder or one trajectory folder."),
     store: str = typer.Argument(..., help="Output Zarr v3 store: a local path or a URL zarr accepts "
-                                "(s3://..., memory://...). An existing store is resumed."),
+                                "(s3://..., memory://...). An existing store is resumed. A local "
+                                "store is locked while written (a second writer is refused); URL "
+                                "stores cannot be locked: run one writer at a time on them."),
     workers: int = typer.Option(1, "--workers", min=1, help="Local dask worker processes "
                                 "(1: run in this process, no dask)."),
     scheduler: str = typer.Option(None, "--scheduler", help="Address of a running dask scheduler "
@@ -68,25 +70,35 @@ def info(
 @app.command()
 def validate(
     store: str = typer.Argument(..., help="A vo-adapt Zarr store (path or URL)."),
+    quick: bool = typer.Option(False, "--quick", help="Metadata and chunk presence only: decode no "
+                               "chunk (seconds instead of a full read of the store)."),
 ) -> None:
-    """Re-check every trajectory: shapes, dtypes, finite values, K, stamps, completeness.
+    """Re-check every trajectory: shapes, dtypes, finite values, K, stamps, completeness, and
+    every chunk: stored, decodable, its crc32c checksum intact (schema 2 stores).
 
     Prints one line per fault and exits 1 when there is any (2 when STORE is not a store).
     """
+    from vo_data import store as vstore
     from vo_data.inspect import validate_store
 
-    faults = validate_store(store)
+    faults = validate_store(store, quick=quick)
     for f in faults:
         print(f"fault: {f}")
     if faults:
         raise typer.Exit(1)
-    print(f"{store}: valid")
+    if vstore.schema_version(vstore.open_store(store)) < 2:
+        print(f"note: {store}: schema_version 1: chunks carry no checksums, so flipped bits are found "
+              "only where a codec fails; convert again for checksummed chunks")
+    what = "metadata and chunk presence" if quick else "every chunk decoded"
+    print(f"{store}: valid ({what})")
 
 
 @app.command()
 def augment(
     store: str = typer.Argument(..., help="A vo-adapt Zarr store (path or URL), 10 Hz or upsampled; "
-                                "streams are added to every complete trajectory in place."),
+                                "streams are added to every complete trajectory in place. A local "
+                                "store is locked while written (a second writer is refused); URL "
+                                "stores cannot be locked: run one writer at a time on them."),
     regime: str = typer.Option("all", "--regime", help="Stream to build: nominal, blur, blur_noise "
                                "or all."),
     exposure_ms: float = typer.Option(12.5, "--exposure-ms", help="Exposure time in ms, centred on "
@@ -124,7 +136,8 @@ def augment(
 @app.command()
 def synth(
     out_root: str = typer.Argument(..., help="Output raw root; trajectories land in "
-                                   "OUT_ROOT/<env>/Data_easy/P000, P001, ..."),
+                                   "OUT_ROOT/<env>/Data_easy/P000, P001, ... Locked while written "
+                                   "(a second `synth` into it is refused)."),
     env: str = typer.Option("Fixture", "--env", help="Environment folder name (also part of the seed)."),
     trajectories: int = typer.Option(2, "--trajectories", help="Number of trajectories P000..P<N-1>."),
     frames: int = typer.Option(40, "--frames", help="Frames per trajectory (>= 2)."),
@@ -158,7 +171,9 @@ def upsample(
     in_store: str = typer.Argument(..., help="Source vo-adapt store (path or URL), e.g. the 10 Hz "
                                    "store written by `vo-data convert`."),
     out_store: str = typer.Argument(..., help="Output store (path or URL) for the re-rendered "
-                                    "trajectories, same keys and layout. An existing one is resumed."),
+                                    "trajectories, same keys and layout. An existing one is resumed. "
+                                    "A local store is locked while written (a second writer is "
+                                    "refused); URL stores cannot be locked: run one writer at a time."),
     rate_hz: float = typer.Option(40.0, "--rate-hz", help="Output frame rate in Hz, at least the "
                                   "source rate (equal reproduces the source; need not be a multiple)."),
     trajectory: list[str] = typer.Option(None, "--trajectory", help="Only this trajectory key "

@@ -186,48 +186,86 @@ def _check_attrs(where: str, g: zarr.Group) -> list[str]:
     return faults
 
 
-def _check_values(where: str, name: str, arr: zarr.Array) -> list[str]:
-    """Stream one array and check what its contract says about its values."""
-    faults = []
+MAX_CHUNK_FAULTS = 20  # per array; the rest are counted in one line
+
+
+def _value_fault(where: str, name: str, arr: zarr.Array, s: int, block: np.ndarray,
+                 prev_stamp: float) -> str | None:
+    """The first thing wrong with the values of one block (frames s..), or None."""
+    if arr.dtype.kind == "f" and not np.isfinite(block).all():
+        bad = np.argwhere(~np.isfinite(block.reshape(block.shape[0], -1)))[0, 0] + s
+        return f"{where}/{name}: non-finite values (first at frame {bad}); expected finite numbers"
+    if name == "depth_m" and (block < 0).any():
+        return f"{where}/{name}: negative depths; expected z-depth >= 0 metres"
+    if name == "flow_mask":
+        extra = sorted(set(np.unique(block).tolist()) - set(MASK_CODES))
+        if extra:
+            return f"{where}/{name}: mask codes {extra}; expected only {list(MASK_CODES)}"
+    if name == "T_world_cam":
+        bottom_ok = np.allclose(block[:, 3], [0.0, 0.0, 0.0, 1.0], atol=0)
+        R = block[:, :3, :3]
+        orth = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max(initial=0) < ROTATION_TOL
+        det_ok = (np.linalg.det(R) > 0).all() if len(R) else True
+        if not (bottom_ok and orth and det_ok):
+            return (f"{where}/{name}: poses are not rigid transforms (bottom row [0,0,0,1], "
+                    f"orthonormal rotation with det +1 to {ROTATION_TOL:g}) in frames {s}..")
+    if name == "stamp_s":
+        steps = np.diff(np.concatenate([[prev_stamp], block]))
+        if (steps <= 0).any():
+            i = int(np.argmax(steps <= 0)) + s
+            return f"{where}/{name}: stamps not strictly increasing at frame {i}; expected monotonic seconds"
+    return None
+
+
+def _check_values(where: str, name: str, arr: zarr.Array, quick: bool = False) -> list[str]:
+    """Check every chunk of one array: stored, intact (decodes, checksum) and, unless ``quick``
+    (chunk presence only, nothing decoded), its values. One fault per bad chunk (up to
+    :data:`MAX_CHUNK_FAULTS`, then a count) plus the first value fault."""
+    faults: list[str] = []
+    n = int(arr.shape[0]) if arr.ndim else 0
+    if n == 0:
+        return faults
+    c = int(arr.chunks[0])
+    bad_chunks = 0
+    value_fault = None
     prev_stamp = -np.inf
-    try:
-        stored, expected = arr.nchunks_initialized, arr.nchunks
-        if stored != expected:  # the store writes every chunk, zero ones included
-            return [f"{where}/{name}: {expected - stored} of {expected} chunk(s) missing; expected "
-                    "every chunk stored"]
-        for s, block in _blocks(arr):
-            if arr.dtype.kind == "f" and not np.isfinite(block).all():
-                bad = np.argwhere(~np.isfinite(block.reshape(block.shape[0], -1)))[0, 0] + s
-                return [f"{where}/{name}: non-finite values (first at frame {bad}); expected finite numbers"]
-            if name == "depth_m" and (block < 0).any():
-                return [f"{where}/{name}: negative depths; expected z-depth >= 0 metres"]
-            if name == "flow_mask":
-                codes = np.unique(block)
-                extra = sorted(set(codes.tolist()) - set(MASK_CODES))
-                if extra:
-                    return [f"{where}/{name}: mask codes {extra}; expected only {list(MASK_CODES)}"]
-            if name == "T_world_cam":
-                bottom_ok = np.allclose(block[:, 3], [0.0, 0.0, 0.0, 1.0], atol=0)
-                R = block[:, :3, :3]
-                orth = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max(initial=0) < ROTATION_TOL
-                det_ok = (np.linalg.det(R) > 0).all() if len(R) else True
-                if not (bottom_ok and orth and det_ok):
-                    return [f"{where}/{name}: poses are not rigid transforms (bottom row [0,0,0,1], "
-                            f"orthonormal rotation with det +1 to {ROTATION_TOL:g}) in frames {s}.."]
-            if name == "stamp_s":
-                steps = np.diff(np.concatenate([[prev_stamp], block]))
-                if (steps <= 0).any():
-                    i = int(np.argmax(steps <= 0)) + s
-                    return [f"{where}/{name}: stamps not strictly increasing at frame {i}; expected "
-                            "monotonic seconds"]
-                prev_stamp = block[-1] if len(block) else prev_stamp
-    except Exception as e:  # a corrupt or missing chunk: report it like any other fault
-        faults.append(f"{where}/{name}: unreadable ({type(e).__name__}: {' '.join(str(e).split())[:160]})")
+    for k in range(-(-n // c)):
+        try:
+            if quick:
+                if not store.chunk_present(arr, k):
+                    raise store.missing_chunk_error(arr, k)
+                continue
+            block = store.read_chunk(arr, k)
+        except store.IntegrityError as e:
+            bad_chunks += 1
+            if bad_chunks <= MAX_CHUNK_FAULTS:
+                faults.append(f"{where}/{name}: {e.detail}")
+            prev_stamp = -np.inf
+            continue
+        if value_fault is None:
+            value_fault = _value_fault(where, name, arr, k * c, block, prev_stamp)
+        prev_stamp = block[-1] if name == "stamp_s" and len(block) else prev_stamp
+    if bad_chunks > MAX_CHUNK_FAULTS:
+        faults.append(f"{where}/{name}: {bad_chunks - MAX_CHUNK_FAULTS} more bad chunk(s) "
+                      f"({bad_chunks} of {-(-n // c)} in all)")
+    if value_fault is not None:
+        faults.append(value_fault)
     return faults
 
 
-def validate_trajectory(url: str, key: str, g: zarr.Group) -> list[str]:
-    """Faults of one trajectory group: one line each, empty when it keeps the contract."""
+def _check_codecs(where: str, name: str, arr: zarr.Array, schema: int) -> list[str]:
+    if schema >= 2 and not store.has_checksum(arr):
+        return [f"{where}/{name}: no crc32c checksum codec; expected every array of a schema "
+                f"{schema} store to end its codecs with crc32c"]
+    return []
+
+
+def validate_trajectory(url: str, key: str, g: zarr.Group, *, quick: bool = False,
+                        schema: int = store.SCHEMA_VERSION) -> list[str]:
+    """Faults of one trajectory group: one line each, empty when it keeps the contract.
+
+    ``quick``: metadata and chunk presence only (no chunk decoded).
+    """
     where = f"{url}/{key}"
     faults = []
     if not store.is_complete(g):
@@ -248,7 +286,7 @@ def validate_trajectory(url: str, key: str, g: zarr.Group) -> list[str]:
         elif tuple(arr.shape) != shape or arr.dtype != dtype:
             faults.append(f"{where}/{name}: is {tuple(arr.shape)} {arr.dtype}; expected {shape} {dtype}")
         else:
-            faults += _check_values(where, name, arr)
+            faults += _check_codecs(where, name, arr, schema) + _check_values(where, name, arr, quick)
     for name, arr in arrays.items():
         if name in store.base_arrays(0, 1, 1):
             continue
@@ -256,7 +294,8 @@ def validate_trajectory(url: str, key: str, g: zarr.Group) -> list[str]:
             faults.append(f"{where}/{name}: {arr.shape[0] if arr.ndim else 0} frames; expected T = {t}")
         if not store.is_array_complete(g, name):
             faults.append(f"{where}/{name}: incomplete (complete = false); expected a finished array")
-        faults += _check_values(where, name, arr)
+            continue  # an unfinished array may lack chunks; the fault above says it
+        faults += _check_codecs(where, name, arr, schema) + _check_values(where, name, arr, quick)
     return faults
 
 
@@ -288,16 +327,19 @@ def _stale_consolidated(url: str, root: zarr.Group) -> list[str]:
             "expected it to match: rerun the last stage (it re-consolidates)"]
 
 
-def validate_store(url: str) -> list[str]:
+def validate_store(url: str, quick: bool = False) -> list[str]:
     """Every fault of the store, one line each (empty list: the store keeps the contract).
 
     Reads every node's own metadata (never the consolidated cache), and reports a stale cache.
+    Decodes every chunk of every array (checking its crc32c in a schema 2 store) and reports each
+    missing or undecodable chunk; ``quick`` checks metadata and chunk presence only.
     """
     root = store.open_store(url, "r", consolidated=False)
     keys = store.list_trajectories(root, complete_only=False)
     if not keys:
         return [f"{url}: no trajectories; expected at least one <env>/<difficulty>/<traj> group"]
     faults = _stale_consolidated(url, root)
+    schema = store.schema_version(root)
     for key in keys:
-        faults += validate_trajectory(url, key, root[key])
+        faults += validate_trajectory(url, key, root[key], quick=quick, schema=schema)
     return faults

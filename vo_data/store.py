@@ -498,7 +498,17 @@ def iter_chunk_ranges(frames: int, chunk_frames: int) -> Iterable[tuple[int, int
 
 # ----------------------------------------------------------------------------- checked reads
 class IntegrityError(UserError):
-    """A chunk of a store is missing or does not decode: one line naming store, array and chunk."""
+    """A chunk of a store is missing or does not decode: one line naming store, array and chunk.
+
+    ``detail`` is the chunk's part of the message (``chunk 3 (<key>) is missing``).
+    """
+
+    def __init__(self, message: str, detail: str = "") -> None:
+        super().__init__(message)
+        self.detail = detail or message
+
+    def __reduce__(self):  # survives pickling (pool workers)
+        return (type(self), (str(self), self.detail))
 
 
 def store_name(arr: zarr.Array) -> str:
@@ -524,18 +534,20 @@ def _short(e: BaseException) -> str:
     return f"{type(e).__name__}: {text[:140]}" if text else type(e).__name__
 
 
+_DAMAGED = ("(the store is damaged: run `vo-data validate` and rebuild it with the stage that wrote "
+            "this array)")
+
+
 def missing_chunk_error(arr: zarr.Array, k: int) -> IntegrityError:
-    return IntegrityError(
-        f"{store_name(arr)}: array {arr.path}: chunk {k} ({chunk_key(arr, k)}) is missing; expected "
-        "every chunk of a complete array stored (the store is damaged: run `vo-data validate` and "
-        "rebuild it with the stage that wrote this array)")
+    """The error for chunk ``k`` of ``arr`` not stored."""
+    detail = f"chunk {k} ({chunk_key(arr, k)}) is missing; expected every chunk stored"
+    return IntegrityError(f"{store_name(arr)}: array {arr.path}: {detail} {_DAMAGED}", detail)
 
 
 def decode_error(arr: zarr.Array, k: int, e: BaseException) -> IntegrityError:
-    return IntegrityError(
-        f"{store_name(arr)}: array {arr.path}: chunk {k} ({chunk_key(arr, k)}) cannot be decoded "
-        f"({_short(e)}); expected intact chunks (the store is damaged: run `vo-data validate` and "
-        "rebuild it with the stage that wrote this array)")
+    """The error for chunk ``k`` of ``arr`` failing to decode with ``e``."""
+    detail = f"chunk {k} ({chunk_key(arr, k)}) cannot be decoded ({_short(e)}); expected an intact chunk"
+    return IntegrityError(f"{store_name(arr)}: array {arr.path}: {detail} {_DAMAGED}", detail)
 
 
 def read_chunk(arr: zarr.Array, k: int) -> np.ndarray:

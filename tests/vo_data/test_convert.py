@@ -270,7 +270,8 @@ def test_validate_catches_each_fault(tmp_path, monkeypatch, capsys):
     p0, p1 = f"{url}/Fixture/Data_easy/P000", f"{url}/Fixture/Data_easy/P001"
     expected = [f"{url}: consolidated metadata is stale for 2 node(s)", f"{p0}: K", f"{p0}/depth_m: non-finite values (first at frame 3)",
                 f"{p0}/stamp_s: stamps not strictly increasing at frame 3", f"{p1}: incomplete",
-                f"{p1}/rgb: unreadable", f"{p1}/flow_mask: 1 of 3 chunk(s) missing"]
+                f"{p1}/rgb: chunk 1 (Fixture/Data_easy/P001/rgb/c/1/0/0/0) cannot be decoded (ValueError: crc32c checksum mismatch)",
+                f"{p1}/flow_mask: chunk 2 (Fixture/Data_easy/P001/flow_mask/c/2/0/0) is missing"]
     for want in expected:
         assert sum(want in line for line in lines) == 1, (want, lines)
 
@@ -287,9 +288,10 @@ def test_validate_catches_wrong_shapes(tmp_path, monkeypatch, capsys):
     assert code == 1
     assert "flow_mask: is (4, 8, 8) uint8; expected (3, 8, 8) uint8" in out
     assert "images/blur: 3 frames; expected T = 4" in out
-    assert "images/blur: 1 of 1 chunk(s) missing" in out  # created, never written
+    assert "images/blur: chunk 0 (Fixture/Data_easy/P000/images/blur/c/0/0/0) is missing" in out  # never written
+    assert "images/blur: no crc32c checksum codec" in out  # created bypassing vo_data.store
     assert "consolidated metadata is stale" in out  # the writes above bypassed vo_data.store
-    assert len(out.strip().splitlines()) == 4
+    assert len(out.strip().splitlines()) == 5
 
 
 def test_fixture_geometry_survives_ingest(tmp_path):

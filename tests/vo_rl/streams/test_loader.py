@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from concurrent.futures import Future
+
 import numpy as np
 import pytest
 
@@ -184,7 +186,7 @@ def test_reads_whole_chunks_and_prefetches_the_next(coded_store, monkeypatch):
     assert 1 in flow_requests                        # the next chunk was asked for ahead of use
     for r in readers:                                # let in-flight loads finish before counting
         for chunk in list(r._chunks.values()):
-            if isinstance(chunk, loader.Future):
+            if isinstance(chunk, Future):
                 chunk.result()
     flow_loads = [k for p, k in loads if p.endswith("flow_px")]
     assert len(flow_loads) == len(set(flow_loads))  # each chunk read once
