@@ -129,23 +129,80 @@ def load_config(cls: type[C], mapping: Mapping[str, Any] | None = None, source: 
     return _build(cls, dict(mapping or {}), source)
 
 
-def read_yaml_mapping(path: str | Path) -> dict[str, Any]:
-    """The top-level mapping of a YAML config file; UserError naming the file otherwise."""
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that refuses a mapping with a repeated key (PyYAML keeps the last one
+    silently; a config that says a value twice is a mistake, not a choice)."""
+
+
+def _construct_unique_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False) -> dict:
+    seen: dict[Any, Any] = {}
+    for key_node, _ in node.value:
+        if key_node.tag == "tag:yaml.org,2002:merge":  # "<<: *anchor" merges, no key of its own
+            continue
+        key = loader.construct_object(key_node, deep=deep)
+        try:
+            first = seen.get(key)
+        except TypeError:  # an unhashable key: SafeLoader reports it below
+            continue
+        if first is not None:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"duplicate key {key!r} (first on line {first.line + 1}, again on line "
+                f"{key_node.start_mark.line + 1}); expected each key once", key_node.start_mark)
+        seen[key] = key_node.start_mark
+    return yaml.SafeLoader.construct_mapping(loader, node, deep=deep)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_unique_mapping)
+
+
+def safe_load(text: str) -> Any:
+    """``yaml.safe_load`` that refuses duplicate keys (raises ``yaml.YAMLError``)."""
+    return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
+
+
+def read_yaml_mapping(path: str | Path, allow_empty: bool = False) -> dict[str, Any]:
+    """The top-level mapping of a YAML config file; UserError naming the file otherwise.
+
+    Refused, each with one line: a missing file or a folder, bytes that are not UTF-8 text (a binary
+    file), invalid YAML, a key given twice in one mapping, a top level that is not a mapping, and
+    an empty file (or one holding only comments / ``null``) unless ``allow_empty``: callers whose
+    defaults are a long run (the paper's training) must not start it from an empty file.
+    """
     path = Path(path)
     if not path.is_file():
-        raise UserError(f"{path}: config file not found")
+        raise UserError(f"{path}: config file not found" + ("; it is a folder" if path.is_dir() else ""))
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise UserError(f"{path}: not a text file (byte {e.start} is not UTF-8); expected a YAML "
+                        "config") from None
+    except OSError as e:
+        raise UserError(f"{path}: cannot read the config ({e.strerror})") from None
+    try:
+        data = safe_load(text)
     except yaml.YAMLError as e:
-        raise UserError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+        lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        problem = getattr(e, "problem", None) or (lines[0] if lines else type(e).__name__)
+        raise UserError(f"{path}: not valid YAML{where} ({problem})") from None
+    if data is None:
+        if not allow_empty:
+            raise UserError(f"{path}: empty config (no settings); expected a mapping of settings "
+                            "(an empty file would silently mean all defaults)")
+        data = {}
     if not isinstance(data, Mapping):
-        raise UserError(f"{path}: expected a mapping at the top level")
+        raise UserError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
     return dict(data)
 
 
-def load_yaml_config(cls: type[C], path: str | Path, section: str | None = None) -> C:
-    """Load ``cls`` from a YAML file (optionally one top-level ``section`` of it)."""
-    data = read_yaml_mapping(path)
+def load_yaml_config(cls: type[C], path: str | Path, section: str | None = None,
+                     allow_empty: bool = False) -> C:
+    """Load ``cls`` from a YAML file (optionally one top-level ``section`` of it).
+
+    ``allow_empty`` as for :func:`read_yaml_mapping` (the file, not the section).
+    """
+    data = read_yaml_mapping(path, allow_empty=allow_empty)
     if section is not None:
         data = data.get(section, {}) or {}
     return load_config(cls, data, f"{path}" + (f":{section}" if section else ""))
