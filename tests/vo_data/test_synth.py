@@ -491,3 +491,78 @@ def test_cli_synth(tmp_path):
     assert len(list((out / "Cli" / "Data_easy" / "P000" / "flow_lcam_front").iterdir())) == 2
     r = subprocess.run(cmd[:-3] + ["--frames", "1"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "frames" in r.stderr
+
+
+# --- every seed works ------------------------------------------------------------------------
+# sha256 of repr(scene) + repr(trajectory params), first 16 hex digits, computed with the code
+# before scene re-draws existed (commit 109e16b): seeds that never failed must give the same scene.
+BEFORE_REDRAWS = {
+    (0, "Fixture", 0): "d4932e132da140ca", (1, "Fixture", 1): "e77a2590fd46d1cf",
+    (7, "HardCheck", 0): "f3c1c373459564c2", (3, "Test", 2): "fda56774be1a7adb",
+    (42, "Train", 0): "c4d28b1041434526", (5, "Fixture", 3): "6c31cc5fc580f480",
+}
+# (seed, env) pairs whose first scene admits no trajectory loop (they raised RuntimeError before)
+USED_TO_FAIL = [(2, "HardCheck"), (121, "Test")]
+USED_TO_FAIL_SLOW = [(155, "Train"), (90817, "HardCheck")]
+
+
+def _scene_hash(f) -> str:
+    return hashlib.sha256((repr(f.scene) + repr(f.trajectory.params)).encode()).hexdigest()[:16]
+
+
+def test_seeds_that_worked_give_the_scenes_they_gave_before_redraws():
+    for (seed, env, index), want in BEFORE_REDRAWS.items():
+        assert _scene_hash(fixture(seed, env, index, 16)) == want, (seed, env, index)
+
+
+def _drawn(monkeypatch) -> list[int]:
+    """Record the re-draw index of every scene build_scene is asked for."""
+    import importlib
+
+    fixture_mod = importlib.import_module("vo_data.synth.fixture")  # the module, not the function
+    redraws, real_rng = [], fixture_mod.fixture_rng
+
+    def recording_rng(seed, env, index, redraw=0):
+        redraws.append(redraw)
+        return real_rng(seed, env, index, redraw)
+
+    monkeypatch.setattr(fixture_mod, "fixture_rng", recording_rng)
+    return redraws
+
+
+def _check_redrawn(monkeypatch, pairs):
+    from vo_data.synth.trajectory import MAX_TURN_RAD_PER_M
+
+    for seed, env in pairs:
+        redraws = _drawn(monkeypatch)
+        f = fixture(seed, env, 0, 16)
+        assert redraws[0] == 0 and len(redraws) >= 2, (seed, env, redraws)  # the first scene failed
+        assert redraws == list(range(len(redraws)))  # a bounded sequence 0, 1, 2, ...
+        again = fixture(seed, env, 0, 16)  # deterministic
+        assert _scene_hash(again) == _scene_hash(f)
+        # the scene keeps the generator's contract: loop inside the room, turn rate bounded
+        traj = f.trajectory
+        pts = traj.loop_point(np.linspace(0, 2 * np.pi, 512))
+        assert (pts > np.asarray(f.scene.room_min)).all() and (pts < np.asarray(f.scene.room_max)).all()
+        s = np.linspace(0, traj.perimeter_m, 2048, endpoint=False)
+        h = traj.heading_of_arc(s)
+        turn = np.abs(np.angle(np.exp(1j * np.diff(h, append=h[:1]))))
+        assert turn.max() / (s[1] - s[0]) <= MAX_TURN_RAD_PER_M
+
+
+def test_seeds_that_used_to_fail_are_redrawn_deterministically(monkeypatch):
+    _check_redrawn(monkeypatch, USED_TO_FAIL)
+
+
+@pytest.mark.slow
+def test_more_seeds_that_used_to_fail(monkeypatch):
+    _check_redrawn(monkeypatch, USED_TO_FAIL_SLOW)
+
+
+@pytest.mark.slow
+def test_every_seed_env_pair_gives_a_fixture():
+    envs = ("Fixture", "HardCheck", "Test", "Train", "Office")
+    for seed in range(60):
+        for env in envs:
+            f = fixture(seed, env, seed % 3, 16)
+            assert f.trajectory.perimeter_m > 0

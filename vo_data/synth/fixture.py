@@ -16,10 +16,13 @@ import numpy as np
 from vo_data.geometry import intrinsics_matrix, relative_pose, rigid_flow
 from vo_data.synth.scene import Box, Material, Scene, render_view
 from vo_data.synth.textures import PHOTOS, PLAIN
-from vo_data.synth.trajectory import Trajectory, sample_trajectory_params
+from vo_data.synth.trajectory import LoopDrawError, Trajectory, sample_trajectory_params
 
 # Bump when anything changes the pixels a given (seed, env, index, size) produces.
+# (Re-draws for scenes without a trajectory loop changed only seeds that used to fail: still 1.)
 SYNTH_VERSION = 1
+#: Scene re-draws after the first scene of a (seed, env, index) admits no trajectory loop.
+MAX_REDRAWS = 32
 BOX_CLEARANCE_M = 0.7
 GRAY_PHOTOS = ("brick", "gravel", "grass", "camera", "coins", "moon", "page", "text", "cell")
 FLOOR_TEXTURES = ("gravel", "grass", "brick", "coins", "ihc")
@@ -28,11 +31,16 @@ WALL_TEXTURES = ("brick", "camera", "astronaut", "coffee", "rocket", "chelsea", 
 BOX_TEXTURES = tuple(sorted(set(PHOTOS)))
 
 
-def fixture_rng(seed: int, env: str, index: int) -> np.random.Generator:
-    """The generator that draws trajectory ``index`` of environment ``env`` under ``seed``."""
-    if seed < 0 or index < 0:
-        raise ValueError(f"seed and index must be >= 0, got {seed}, {index}")
-    return np.random.default_rng(np.random.SeedSequence([seed, zlib.crc32(env.encode()), index]))
+def fixture_rng(seed: int, env: str, index: int, redraw: int = 0) -> np.random.Generator:
+    """The generator that draws trajectory ``index`` of environment ``env`` under ``seed``.
+
+    ``redraw`` k > 0 gives the k-th re-draw's generator, ``(seed, crc32(env), index, k)``: used
+    only when the scene drawn from the previous one admits no trajectory loop (:func:`fixture`).
+    """
+    if seed < 0 or index < 0 or redraw < 0:
+        raise ValueError(f"seed, index and redraw must be >= 0, got {seed}, {index}, {redraw}")
+    entropy = [seed, zlib.crc32(env.encode()), index] + ([redraw] if redraw else [])
+    return np.random.default_rng(np.random.SeedSequence(entropy))
 
 
 def _material(rng: np.random.Generator, names: tuple[str, ...], tile_m: tuple[float, float]) -> Material:
@@ -154,5 +162,22 @@ def fixture(seed: int, env: str, index: int, size: int | tuple[int, int] = 640) 
     The scene and trajectory do not depend on the image size, the frame count or the rate.
     """
     width, height = (size, size) if isinstance(size, int) else (int(size[0]), int(size[1]))
-    scene, traj = build_scene(fixture_rng(seed, env, index))
+    scene, traj = draw_scene(seed, env, index)
     return Fixture(seed, env, index, width, height, scene, traj)
+
+
+def draw_scene(seed: int, env: str, index: int) -> tuple[Scene, Trajectory]:
+    """The scene and trajectory of (seed, env, index): :func:`build_scene` from
+    ``fixture_rng(seed, env, index)``; when that room admits no trajectory loop (about 1 in 100),
+    the whole scene is drawn again from ``fixture_rng(seed, env, index, k)`` for k = 1, 2, ...,
+    up to :data:`MAX_REDRAWS`. Deterministic: the same (seed, env, index) always takes the same
+    path, and every seed that needed no re-draw gives what it gave before re-draws existed.
+    """
+    for k in range(MAX_REDRAWS + 1):
+        try:
+            return build_scene(fixture_rng(seed, env, index, k))
+        except LoopDrawError:
+            continue
+    # each draw fails with p ~ 1e-2 independently: 1e-2 ** 33 never happens
+    raise RuntimeError(f"fixture ({seed}, {env!r}, {index}): no scene with a trajectory loop in "
+                       f"{MAX_REDRAWS + 1} draws")

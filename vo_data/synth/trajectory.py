@@ -22,6 +22,7 @@ from vo_data.geometry import ned_body_to_opencv, se3
 
 ARC_SAMPLES = 4096
 MAX_TURN_RAD_PER_M = 0.8
+LOOP_DRAWS = 1000  # loops drawn per room before the room itself is redrawn
 
 
 @dataclass(frozen=True)
@@ -150,14 +151,21 @@ class Trajectory:
         return ned_body_to_opencv(self.body_pose_at(t))
 
 
+class LoopDrawError(RuntimeError):
+    """No loop of the room passed the turn-rate bound within the allowed draws."""
+
+
 def sample_trajectory_params(rng: np.random.Generator, room_min: np.ndarray, room_max: np.ndarray,
                              wall_margin_m: float = 0.8, floor_margin_m: float = 0.6,
                              ceiling_margin_m: float = 0.5, harmonics: int = 3,
-                             max_turn_rad_per_m: float = MAX_TURN_RAD_PER_M) -> TrajectoryParams:
+                             max_turn_rad_per_m: float = MAX_TURN_RAD_PER_M,
+                             draws: int = LOOP_DRAWS) -> TrajectoryParams:
     """Random trajectory parameters whose loop stays ``*_margin_m`` inside the room.
 
     Loops whose look-at heading turns faster than ``max_turn_rad_per_m`` somewhere (tight curves
-    would spin the camera far beyond what a KLT tracker can follow) are redrawn.
+    would spin the camera far beyond what a KLT tracker can follow) are redrawn, up to ``draws``
+    times; then :class:`LoopDrawError` (some rooms rarely admit one: the caller redraws the room,
+    :func:`vo_data.synth.fixture.fixture`).
     """
     room_min = np.asarray(room_min, dtype=np.float64)
     room_max = np.asarray(room_max, dtype=np.float64)
@@ -165,7 +173,7 @@ def sample_trajectory_params(rng: np.random.Generator, room_min: np.ndarray, roo
     hi = room_max - [wall_margin_m, wall_margin_m, floor_margin_m]
     k = np.arange(1, harmonics + 1, dtype=np.float64)[:, None]
     theta = np.linspace(0, 2 * np.pi, 1024, endpoint=False)
-    for _ in range(1000):
+    for _ in range(draws):
         A = rng.normal(size=(harmonics, 3)) / k**1.5
         B = rng.normal(size=(harmonics, 3)) / k**1.5
         kt = theta[:, None] * k[:, 0]
@@ -193,4 +201,4 @@ def sample_trajectory_params(rng: np.random.Generator, room_min: np.ndarray, roo
         turn = np.abs(np.angle(np.exp(1j * np.diff(traj.heading_of_arc(s), append=traj.heading_of_arc(s[:1])))))
         if turn.max() / (s[1] - s[0]) <= max_turn_rad_per_m:
             return params
-    raise RuntimeError("could not draw a trajectory loop")  # pragma: no cover - not with these bounds
+    raise LoopDrawError(f"no loop within {max_turn_rad_per_m} rad/m of turn in {draws} draws")
