@@ -16,8 +16,10 @@ app = make_app("vo-data", "TartanAirV2-layout trajectories -> chunked Zarr store
 
 @app.command()
 def convert(
-    raw_root: str = typer.Argument(..., help="Raw TartanAirV2 data: a root of environments, one "
-                                   "environment, one Data_* folder or one trajectory folder."),
+    raw_root: str = typer.Argument(..., help="Raw data: TartanAirV2 (a root of environments, one "
+                                   "environment, one Data_* folder or one trajectory folder), or "
+                                   "EuRoC / TUM-VI / UZH-FPV sequences (one sequence folder or a folder "
+                                   "of them), detected from the files."),
     store: str = typer.Argument(..., help="Output Zarr v3 store: a local path or a URL zarr accepts "
                                 "(s3://..., memory://...). An existing store is resumed."),
     workers: int = typer.Option(1, "--workers", min=1, help="Local dask worker processes "
@@ -28,9 +30,47 @@ def convert(
                                    "90-degree TartanAir pinhole, fx = fy = W/2, cx = (W-1)/2, cy = (H-1)/2)."),
     rate_hz: float = typer.Option(10.0, "--rate-hz", help="Frame rate of the raw data, Hz."),
     chunk_frames: int = typer.Option(8, "--chunk-frames", help="Frames per chunk of the image arrays."),
-    camera: str = typer.Option("lcam_front", "--camera", help="Raw camera id to read."),
+    camera: str = typer.Option(None, "--camera", help="Raw camera id to read (default lcam_front "
+                               "for TartanAirV2, cam0 for the real datasets)."),
+    fmt: str = typer.Option(None, "--format", help="Raw format: tartanair, euroc, tumvi or uzhfpv "
+                            "(default: detected from the folder)."),
+    calib: str = typer.Option(None, "--calib", help="Real datasets: a Kalibr camchain(-imucam) yaml "
+                              "or ASL sensor.yaml to use instead of the sequence's own calibration."),
 ) -> None:
-    """Stream every raw trajectory under RAW_ROOT into one chunked Zarr store (resumable)."""
+    """Stream every raw trajectory or sequence under RAW_ROOT into one chunked Zarr store (resumable).
+
+    Real sequences (EuRoC, TUM-VI, UZH-FPV) get grey images/nominal, int64 stamps, the camera
+    model, the IMU and the ground truth at its own stamps (docs/real_datasets.md).
+    """
+    from pathlib import Path
+
+    from vo_data.config import check_choice
+
+    if fmt is not None:
+        check_choice("--format", fmt, ("tartanair", "euroc", "tumvi", "uzhfpv"))
+    real = fmt in ("euroc", "tumvi", "uzhfpv")
+    if fmt is None and Path(raw_root).is_dir():
+        from vo_data.datasets.readers import discover_sequences
+
+        try:
+            real = bool(discover_sequences(Path(raw_root)))
+        except UserError:
+            real = False
+    if real:
+        if intrinsics is not None or rate_hz != 10.0:
+            raise UserError("--intrinsics/--rate-hz: the real datasets take both from their files; "
+                            "expected them only with TartanAirV2 data")
+        from vo_data.stages.convert_real import RealConvertConfig, convert_real
+
+        rcfg = RealConvertConfig(format=fmt, calib=calib, camera=camera or "cam0", chunk_frames=chunk_frames)
+        report = convert_real(raw_root, store, rcfg, workers=workers, scheduler=scheduler)
+        report.print_summary(store)
+        if report.failures:
+            raise typer.Exit(UserError.exit_code)
+        return
+    if calib is not None:
+        raise UserError("--calib: only for EuRoC / TUM-VI / UZH-FPV sequences")
+    camera = camera or "lcam_front"
     from vo_data.stages.convert import ConvertConfig, convert as run_convert
 
     values = None
@@ -137,13 +177,44 @@ def synth(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing trajectories written "
                                    "with other parameters (default: refuse; identical ones are skipped)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+    fmt: str = typer.Option("tartanair", "--format", help="Layout: tartanair, or euroc / tumvi / "
+                            "uzhfpv (the dataset's camera model, resolution, rates, IMU and exact files; "
+                            "--size/--rate-hz/--env/--frames do not apply)."),
+    sequences: int = typer.Option(1, "--sequences", help="euroc/tumvi/uzhfpv: number of sequences."),
+    duration_s: float = typer.Option(3.0, "--duration-s", help="euroc/tumvi/uzhfpv: seconds per sequence."),
+    imu_noise: bool = typer.Option(True, "--imu-noise/--no-imu-noise", help="euroc/tumvi/uzhfpv: IMU "
+                                   "white noise and bias random walk at the dataset's densities."),
+    blank: str = typer.Option(None, "--blank", help="euroc/tumvi/uzhfpv: START:END seconds of flat grey "
+                              "(textureless) frames, e.g. 10:11.5."),
 ) -> None:
-    """Render fixture scenes (textured room + boxes) as raw trajectories in the TartanAirV2 layout.
+    """Render fixture scenes (textured room + boxes) as raw trajectories in the TartanAirV2 layout,
+    or as EuRoC / TUM-VI / UZH-FPV sequences (--format).
 
-    Per trajectory: RGB, float32-in-RGBA depth and uint16 flow PNGs (mask codes), an NED pose file.
+    TartanAirV2: per trajectory RGB, float32-in-RGBA depth and uint16 flow PNGs (mask codes), an
+    NED pose file. Real layouts: grey images through the dataset's distorted camera, a synthetic
+    IMU consistent with the trajectory, ground truth at the mocap rate (docs/real_datasets.md).
 
     Each trajectory is written atomically; ones already written with the same parameters are skipped.
     """
+    from vo_data.config import check_choice
+
+    check_choice("--format", fmt, ("tartanair", "euroc", "tumvi", "uzhfpv"))
+    if fmt != "tartanair":
+        from vo_data.synth.datasets import DatasetSynthConfig, write_dataset_synth
+
+        window = None
+        if blank is not None:
+            try:
+                a, b = (float(x) for x in blank.split(":"))
+            except ValueError:
+                raise UserError(f"--blank {blank!r}: expected START:END seconds, e.g. 10:11.5") from None
+            window = (a, b)
+        dcfg = DatasetSynthConfig(format=fmt, sequences=sequences, duration_s=duration_s, seed=seed,
+                                  imu_noise=imu_noise, blank_s=window, overwrite=overwrite)
+        report = write_dataset_synth(out_root, dcfg, progress=not quiet)
+        print(f"{out_root}: {len(report.written)} {fmt} sequences written, {len(report.skipped)} already "
+              f"complete ({duration_s:g} s each, seed {seed})")
+        return
     from vo_data.synth.writer import SynthConfig, write_synth
 
     cfg = SynthConfig(env=env, trajectories=trajectories, frames=frames, size=size, rate_hz=rate_hz,

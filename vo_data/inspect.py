@@ -142,6 +142,9 @@ def _blocks(arr: zarr.Array) -> Iterator[tuple[int, np.ndarray]]:
 
 
 def _expected_K(g: zarr.Group) -> np.ndarray | None:
+    if store.is_camera_imu(g):
+        fx, fy, cx, cy = g.attrs["camera_model"]["intrinsics"]
+        return intrinsics_from_values(fx, fy, cx, cy)
     rec = store.stage_record(g, "convert")
     cfg = (rec or {}).get("config", {})
     if rec is None:
@@ -157,9 +160,12 @@ def _check_attrs(where: str, g: zarr.Group) -> list[str]:
     missing = [a for a in store.TRAJECTORY_ATTRS + ("stages",) if a not in attrs]
     if missing:
         return [f"{where}: attrs lack {missing}; expected {list(store.TRAJECTORY_ATTRS) + ['stages']}"]
-    if attrs["world_frame"] != store.WORLD_FRAME or attrs["camera_axes"] != store.CAMERA_AXES:
+    world = store.DATASET_WORLD_FRAME if store.is_camera_imu(g) else store.WORLD_FRAME
+    if attrs["world_frame"] != world or attrs["camera_axes"] != store.CAMERA_AXES:
         faults.append(f"{where}: world_frame/camera_axes are {attrs['world_frame']!r}/{attrs['camera_axes']!r}; "
-                      f"expected {store.WORLD_FRAME!r}/{store.CAMERA_AXES!r}")
+                      f"expected {world!r}/{store.CAMERA_AXES!r}")
+    if store.is_camera_imu(g):
+        faults += _check_camera_imu_attrs(where, attrs)
     w, h, rate = attrs["width"], attrs["height"], attrs["rate_hz"]
     if not (isinstance(w, int) and isinstance(h, int) and w > 0 and h > 0):
         faults.append(f"{where}: width/height are {w!r}/{h!r}; expected positive integers")
@@ -186,10 +192,39 @@ def _check_attrs(where: str, g: zarr.Group) -> list[str]:
     return faults
 
 
+def _check_camera_imu_attrs(where: str, attrs: dict) -> list[str]:
+    """The camera model and IMU noise attrs of a camera + IMU sequence parse and fit the images."""
+    from vo_data.datasets.camera import CameraModel
+    from vo_data.datasets.sequence import ImuNoise
+
+    try:
+        cam = CameraModel.from_attrs(attrs["camera_model"])
+        ImuNoise.from_attrs(attrs["imu"])
+    except (KeyError, TypeError, ValueError) as e:
+        return [f"{where}: camera_model/imu attrs do not parse ({type(e).__name__}: {e}); expected "
+                "the form vo-data convert writes"]
+    if (cam.width, cam.height) != (attrs["width"], attrs["height"]):
+        return [f"{where}: camera_model resolution {cam.width}x{cam.height} != width x height "
+                f"{attrs['width']}x{attrs['height']}"]
+    return []
+
+
+def _camera_imu_layout(g: zarr.Group, arrays: dict) -> dict:
+    """The base arrays a camera + IMU group must have, sized from its own stamp arrays."""
+    n_imu = arrays["imu/stamp_ns"].shape[0] if "imu/stamp_ns" in arrays else 0
+    n_gt = arrays["gt/stamp_ns"].shape[0] if "gt/stamp_ns" in arrays else 0
+    extras = [e for e in store.GT_EXTRAS if f"gt/{e}" in arrays]
+    t = arrays["stamp_s"].shape[0]
+    return store.camera_imu_arrays(t, g.attrs["height"], g.attrs["width"], n_imu, n_gt, extras)
+
+
+STAMP_ARRAYS = ("stamp_s", "stamp_ns", "imu/stamp_ns", "gt/stamp_ns")
+
+
 def _check_values(where: str, name: str, arr: zarr.Array) -> list[str]:
     """Stream one array and check what its contract says about its values."""
     faults = []
-    prev_stamp = -np.inf
+    prev_stamp = None
     try:
         stored, expected = arr.nchunks_initialized, arr.nchunks
         if stored != expected:  # the store writes every chunk, zero ones included
@@ -206,7 +241,7 @@ def _check_values(where: str, name: str, arr: zarr.Array) -> list[str]:
                 extra = sorted(set(codes.tolist()) - set(MASK_CODES))
                 if extra:
                     return [f"{where}/{name}: mask codes {extra}; expected only {list(MASK_CODES)}"]
-            if name == "T_world_cam":
+            if name in ("T_world_cam", "gt/T_world_body"):
                 bottom_ok = np.allclose(block[:, 3], [0.0, 0.0, 0.0, 1.0], atol=0)
                 R = block[:, :3, :3]
                 orth = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max(initial=0) < ROTATION_TOL
@@ -214,12 +249,14 @@ def _check_values(where: str, name: str, arr: zarr.Array) -> list[str]:
                 if not (bottom_ok and orth and det_ok):
                     return [f"{where}/{name}: poses are not rigid transforms (bottom row [0,0,0,1], "
                             f"orthonormal rotation with det +1 to {ROTATION_TOL:g}) in frames {s}.."]
-            if name == "stamp_s":
-                steps = np.diff(np.concatenate([[prev_stamp], block]))
+            if name in STAMP_ARRAYS:
+                # int64 stamps compared as int64 (nanoseconds beyond float64's resolution)
+                first = block[:1] - 1 if prev_stamp is None else np.asarray([prev_stamp], block.dtype)
+                steps = np.diff(np.concatenate([first, block]))
                 if (steps <= 0).any():
                     i = int(np.argmax(steps <= 0)) + s
                     return [f"{where}/{name}: stamps not strictly increasing at frame {i}; expected "
-                            "monotonic seconds"]
+                            "monotonic stamps"]
                 prev_stamp = block[-1] if len(block) else prev_stamp
     except Exception as e:  # a corrupt or missing chunk: report it like any other fault
         faults.append(f"{where}/{name}: unreadable ({type(e).__name__}: {' '.join(str(e).split())[:160]})")
@@ -241,7 +278,10 @@ def validate_trajectory(url: str, key: str, g: zarr.Group) -> list[str]:
     if "stamp_s" not in arrays:
         return faults + [f"{where}: no stamp_s array; expected stamp_s (T,) float64"]
     t = arrays["stamp_s"].shape[0]
-    for name, (shape, dtype) in store.base_arrays(t, g.attrs["height"], g.attrs["width"]).items():
+    camera_imu = store.is_camera_imu(g)
+    base = (_camera_imu_layout(g, arrays) if camera_imu
+            else store.base_arrays(t, g.attrs["height"], g.attrs["width"]))
+    for name, (shape, dtype) in base.items():
         arr = arrays.get(name)
         if arr is None:
             faults.append(f"{where}/{name}: missing; expected {shape} {dtype}")
@@ -249,8 +289,13 @@ def validate_trajectory(url: str, key: str, g: zarr.Group) -> list[str]:
             faults.append(f"{where}/{name}: is {tuple(arr.shape)} {arr.dtype}; expected {shape} {dtype}")
         else:
             faults += _check_values(where, name, arr)
+    if camera_imu and "stamp_ns" in arrays and arrays["stamp_ns"].shape == (t,):
+        gap = np.abs(arrays["stamp_ns"][:].astype(np.float64) / 1e9 - arrays["stamp_s"][:]).max(initial=0)
+        if gap > 1e-6:
+            faults.append(f"{where}/stamp_s: differs from stamp_ns / 1e9 by up to {gap:.3g} s; expected "
+                          "the same stamps")
     for name, arr in arrays.items():
-        if name in store.base_arrays(0, 1, 1):
+        if name in base:
             continue
         if arr.shape[:1] != (t,):
             faults.append(f"{where}/{name}: {arr.shape[0] if arr.ndim else 0} frames; expected T = {t}")

@@ -21,6 +21,22 @@ Layout (you may add groups, arrays and attrs; never rename)::
         ...                                 later stages add arrays with :func:`add_array`, e.g.
                                             valid, source_index, images/<regime>, embed/<id>/<regime>;
                                             each carries its own ``complete`` attr
+      <Dataset>/<camera>/<sequence>/   a real camera + IMU sequence (schema 2), e.g.
+            EuRoC/cam0/MH_01_easy; attrs as above plus kind "camera_imu", world_frame "dataset"
+            (the dataset's ground-truth frame), dataset (euroc|tumvi|uzhfpv), camera_model
+            (vo_data.datasets.camera.CameraModel.to_attrs: distortion, coefficients, resolution,
+            T_body_cam, time_offset_s), imu (noise densities, random walks, gravity, their source),
+            sources (the files read); K is the distorted camera's pinhole matrix
+        images/nominal  (T,H,W)   uint8     grey frames as recorded (16-bit PNGs >> 8)
+        stamp_ns        (T,)      int64     camera stamps, nanoseconds, as the files give them
+        stamp_s         (T,)      float64   stamp_ns / 1e9 (convenience; stamp_ns is exact)
+        imu/stamp_ns    (N,)      int64     IMU stamps (the IMU's own rate)
+        imu/gyro_rad_s  (N,3)     float64   angular rate, IMU frame
+        imu/accel_m_s2  (N,3)     float64   specific force, IMU frame
+        gt/stamp_ns     (M,)      int64     ground-truth stamps (its own rate, not resampled)
+        gt/T_world_body (M,4,4)   float64   body (IMU) -> dataset world
+        gt/<extra>      (M,3)     float64   per-row extras the file has (EuRoC: v_world_m_s,
+                                            bias_gyro_rad_s, bias_accel_m_s2)
 
 Rules the functions enforce:
 
@@ -54,7 +70,8 @@ import zarr.errors
 from vo_data import __version__
 from vo_data.errors import UserError
 
-SCHEMA_VERSION = 1
+# 2: real camera + IMU sequences (kind "camera_imu", int64 stamp_ns, imu/, gt/).
+SCHEMA_VERSION = 2
 STORE_FORMAT = "vo-adapt"
 PRODUCER = f"vo-adapt {__version__}"
 
@@ -62,10 +79,16 @@ PRODUCER = f"vo-adapt {__version__}"
 TRAJECTORY_ATTRS = ("rate_hz", "width", "height", "K", "camera", "world_frame", "camera_axes", "source")
 WORLD_FRAME = "ned"
 CAMERA_AXES = "opencv"
+#: ``kind`` attr of a real camera + IMU sequence (groups without the attr are rendered ones).
+KIND_CAMERA_IMU = "camera_imu"
+#: ``world_frame`` of a camera + IMU sequence: the dataset's own ground-truth frame.
+DATASET_WORLD_FRAME = "dataset"
+#: Camera + IMU extras of the ground truth, each (M,3) float64.
+GT_EXTRAS = ("v_world_m_s", "bias_gyro_rad_s", "bias_accel_m_s2")
 
 # Per-frame records (not images) get long time chunks: 1-D/2-D arrays such as stamps and
 # embeddings, and these named ones.
-RECORD_ARRAYS = frozenset({"T_world_cam"})
+RECORD_ARRAYS = frozenset({"T_world_cam", "gt/T_world_body"})
 RECORD_CHUNK_FRAMES = 4096
 DEFAULT_CHUNK_FRAMES = 8
 
@@ -103,6 +126,33 @@ def base_arrays(frames: int, height: int, width: int) -> dict[str, tuple[tuple[i
         "T_world_cam": ((t, 4, 4), np.dtype(np.float64)),
         "stamp_s": ((t,), np.dtype(np.float64)),
     }
+
+
+def camera_imu_arrays(frames: int, height: int, width: int, n_imu: int, n_gt: int,
+                      gt_extras: Iterable[str] = ()) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+    """The base arrays of a camera + IMU sequence (kind ``camera_imu``): name -> (shape, dtype)."""
+    t, h, w = int(frames), int(height), int(width)
+    f8, i8 = np.dtype(np.float64), np.dtype(np.int64)
+    out = {
+        "images/nominal": ((t, h, w), np.dtype(np.uint8)),
+        "stamp_ns": ((t,), i8),
+        "stamp_s": ((t,), f8),
+        "imu/stamp_ns": ((int(n_imu),), i8),
+        "imu/gyro_rad_s": ((int(n_imu), 3), f8),
+        "imu/accel_m_s2": ((int(n_imu), 3), f8),
+        "gt/stamp_ns": ((int(n_gt),), i8),
+        "gt/T_world_body": ((int(n_gt), 4, 4), f8),
+    }
+    for name in gt_extras:
+        if name not in GT_EXTRAS:
+            raise ValueError(f"unknown ground-truth extra {name!r}; expected one of {GT_EXTRAS}")
+        out[f"gt/{name}"] = ((int(n_gt), 3), f8)
+    return out
+
+
+def is_camera_imu(group: zarr.Group) -> bool:
+    """True for a real camera + IMU sequence group."""
+    return group.attrs.get("kind") == KIND_CAMERA_IMU
 
 
 def codecs_for(name: str, dtype: np.dtype) -> tuple[Any, ...]:

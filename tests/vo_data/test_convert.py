@@ -221,7 +221,7 @@ def test_info_json_numbers(tmp_path, monkeypatch, capsys):
     code, out, _ = run_vo_data(monkeypatch, capsys, "info", url, "--json")
     assert code == 0
     info = json.loads(out)
-    assert info["schema_version"] == 1
+    assert info["schema_version"] == 2
     assert info["totals"]["trajectories"] == 2 and info["totals"]["complete"] == 2
     assert info["totals"]["frames"] == 10
     t0 = info["trajectories"][0]

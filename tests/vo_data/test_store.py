@@ -203,9 +203,9 @@ def test_open_errors_name_the_store(tmp_path):
 def test_other_schema_version_refused(tmp_path):
     url = str(tmp_path / "s.zarr")
     store.create_store(url)
-    zarr.open_group(url, mode="r+").attrs["schema_version"] = 2
+    zarr.open_group(url, mode="r+").attrs["schema_version"] = 1
     for fn in (lambda: store.open_store(url), lambda: store.open_store(url, "r+"), lambda: store.create_store(url)):
-        with pytest.raises(UserError, match=rf"{url}: store has schema_version 2 .*expected schema_version 1"):
+        with pytest.raises(UserError, match=rf"{url}: store has schema_version 1 .*expected schema_version 2"):
             fn()
 
 

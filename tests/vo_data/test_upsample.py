@@ -233,7 +233,7 @@ def test_other_schema_version_and_other_bad_stores(tmp_path, monkeypatch, capsys
     zarr.open_group(src, mode="r+").update_attributes({"schema_version": 99})
     code, _, err = run_vo_data(monkeypatch, capsys, "upsample", src, tmp_path / "out.zarr")
     assert code == 2
-    _one_error_line(err, "schema_version 99", "expected schema_version 1")
+    _one_error_line(err, "schema_version 99", "expected schema_version 2")
     code, _, err = run_vo_data(monkeypatch, capsys, "upsample", tmp_path / "nope.zarr", tmp_path / "out.zarr")
     assert code == 2
     _one_error_line(err, "store not found")

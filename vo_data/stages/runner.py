@@ -114,6 +114,33 @@ def finished_frames(root, key: str, stage: str, config: dict, where: str, done: 
     return int(group["stamp_s"].shape[0])
 
 
+def stream_blocks(frames: int, chunk_frames: int, n_buffers: int, fill: Callable[[int, int, int], None],
+                  write: Callable[[int, int, int], int], progress: Callable[[int], None] | None) -> None:
+    """Decode block k+1 in this thread while a writer thread writes block k, chunk by chunk.
+
+    ``fill(buf, start, stop)`` decodes frames start..stop into buffer set ``buf`` (0 or 1);
+    ``write(buf, start, stop)`` writes that set and returns the frames written (counted into
+    ``progress``). Memory holds ``min(2, n_buffers)`` blocks whatever ``frames`` is; each write ends
+    before its buffers are refilled and before this returns, so the bytes equal a serial run's.
+    """
+    from concurrent.futures import Future, ThreadPoolExecutor
+
+    def wait(pending: Future | None) -> None:
+        if pending is not None:
+            n = pending.result()
+            if progress is not None:
+                progress(n)
+
+    n_buf = max(1, min(2, n_buffers))
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="stage-write") as writer:
+        pending: Future | None = None
+        for k, (start, stop) in enumerate(store.iter_chunk_ranges(frames, chunk_frames)):
+            fill(k % n_buf, start, stop)
+            wait(pending)
+            pending = writer.submit(write, k % n_buf, start, stop)
+        wait(pending)
+
+
 def _progress_bar(label: str):
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn

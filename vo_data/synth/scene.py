@@ -286,23 +286,27 @@ def _render_rays(scene: Scene, T_world_cam: np.ndarray, rays_cam: np.ndarray, fo
 
 
 def render_view(scene: Scene, T_world_cam: np.ndarray, K: np.ndarray, width: int, height: int,
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """Render one pinhole view.
+                rays=None) -> tuple[np.ndarray, np.ndarray]:
+    """Render one view (pinhole, or any central camera through ``rays``).
 
     Args:
         scene: the scene.
         T_world_cam: (4,4) camera-to-world pose, OpenCV camera axes, NED world.
         K: (3,3) intrinsics; width, height: image size in pixels.
+        rays: None for the pinhole ``K``, else a function ``rays(u, v) -> (N,3)`` camera-frame
+            ray directions through pixel positions (a distorted camera model's inverse).
     Returns:
-        rgb (H,W,3) uint8 and depth_m (H,W) float32 z-depth at pixel centres. Pixels on a surface
+        rgb (H,W,3) uint8 and depth_m (H,W) float32: the ray parameter at pixel centres, which is
+        z-depth for the pinhole (rays with z = 1) and range for unit rays. Pixels on a surface
         boundary are colour-supersampled (4 extra rays) so silhouettes are antialiased; depth is
         always the centre ray's.
     """
+    ray_fn = (lambda uu, vv: pixel_rays(K, uu, vv)) if rays is None else rays
     T_world_cam = np.asarray(T_world_cam, dtype=np.float64)
     focal = float(np.sqrt(K[0, 0] * K[1, 1]))
     v, u = np.mgrid[0:height, 0:width].astype(np.float64)
     u, v = u.ravel(), v.ravel()
-    rgb, hits = _render_rays(scene, T_world_cam, pixel_rays(K, u, v), focal)
+    rgb, hits = _render_rays(scene, T_world_cam, ray_fn(u, v), focal)
     sid = hits.surface.reshape(height, width)
     edge = np.zeros((height, width), dtype=bool)
     dh = sid[1:, :] != sid[:-1, :]
@@ -315,8 +319,8 @@ def render_view(scene: Scene, T_world_cam: np.ndarray, K: np.ndarray, width: int
     if idx.size:
         acc = np.zeros((idx.size, 3), dtype=np.float32)
         for off in EDGE_SUPERSAMPLES:
-            rays = pixel_rays(K, u[idx] + off[0], v[idx] + off[1])
-            acc += _render_rays(scene, T_world_cam, rays, focal)[0]
+            sub = ray_fn(u[idx] + off[0], v[idx] + off[1])
+            acc += _render_rays(scene, T_world_cam, sub, focal)[0]
         rgb[idx] = acc / len(EDGE_SUPERSAMPLES)
     img = np.clip(np.rint(rgb * 255.0), 0, 255).astype(np.uint8).reshape(height, width, 3)
     depth = hits.t.astype(np.float32).reshape(height, width)

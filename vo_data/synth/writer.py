@@ -158,6 +158,48 @@ def _existing_record(final: Path, record: Path) -> dict | None:
     return found if found is not None else _read_json(final / LEGACY_RECORD)
 
 
+def already_written(final: Path, record: Path, want: dict, overwrite: bool) -> bool:
+    """True when ``final`` exists with the record ``want`` (skip it); False when it is absent or
+    may be replaced (``overwrite``).
+
+    Raises:
+        UserError: it exists with another record (or none) and ``overwrite`` is false.
+    """
+    if not final.exists():
+        return False
+    have = _existing_record(final, record)
+    if have == want:
+        if (final / LEGACY_RECORD).exists():  # an older version's output: move the record out
+            _write_record(record, have)
+            (final / LEGACY_RECORD).unlink()
+        return True
+    if not overwrite:
+        why = "written with other parameters" if have else "not written by vo-data synth"
+        raise UserError(f"{final}: trajectory exists ({why}); expected a new folder, or pass "
+                        "--overwrite to replace it")
+    return False
+
+
+def drop_leftovers(final: Path) -> None:
+    """Remove the hidden ``.NAME.partial`` / ``.NAME.old`` folders an interrupted run left next to
+    ``final`` (never a committed state)."""
+    for stale in (final.with_name(f".{final.name}.partial"), final.with_name(f".{final.name}.old")):
+        if stale.exists():
+            shutil.rmtree(stale)
+
+
+def commit(partial: Path, final: Path, record: Path, value: dict) -> None:
+    """Move the finished ``partial`` folder to ``final`` with its record, in an order that keeps
+    "folder present => its record describes it" true at every step (see the module doc)."""
+    old = final.with_name(f".{final.name}.old")
+    if final.exists():  # --overwrite: move the old copy aside first
+        final.rename(old)
+    _write_record(record, value)
+    partial.rename(final)
+    if old.exists():
+        shutil.rmtree(old)
+
+
 def write_synth(out_root: Path, cfg: SynthConfig, progress: bool = True) -> SynthReport:
     """Write ``cfg.trajectories`` fixture trajectories under ``out_root/<env>/<difficulty>/``.
 
@@ -184,24 +226,13 @@ def write_synth(out_root: Path, cfg: SynthConfig, progress: bool = True) -> Synt
     for i in range(cfg.trajectories):
         final = base / trajectory_name(i)
         record = record_path(out_root, cfg.env, cfg.difficulty, final.name)
-        if final.exists():
-            have = _existing_record(final, record)
-            if have == synth_record(cfg, i):
-                if (final / LEGACY_RECORD).exists():  # an older version's output: move the record out
-                    _write_record(record, have)
-                    (final / LEGACY_RECORD).unlink()
-                report.skipped.append(final)
-                continue
-            if not cfg.overwrite:
-                why = "written with other parameters" if have else "not written by vo-data synth"
-                raise UserError(f"{final}: trajectory exists ({why}); expected a new folder, or pass "
-                                "--overwrite to replace it")
+        if already_written(final, record, synth_record(cfg, i), cfg.overwrite):
+            report.skipped.append(final)
+            continue
         todo.append(i)
     base.mkdir(parents=True, exist_ok=True)
-    for i in range(cfg.trajectories):  # an interrupted run's leftovers, never a committed state
-        for stale in (base / f".{trajectory_name(i)}.partial", base / f".{trajectory_name(i)}.old"):
-            if stale.exists():
-                shutil.rmtree(stale)
+    for i in range(cfg.trajectories):
+        drop_leftovers(base / trajectory_name(i))
     columns = (SpinnerColumn(), TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                TextColumn("frames"), TextColumn("{task.fields[fps]}"), TimeElapsedColumn(),
                TextColumn("eta"), TimeRemainingColumn())
@@ -210,7 +241,6 @@ def write_synth(out_root: Path, cfg: SynthConfig, progress: bool = True) -> Synt
         for i in todo:
             final = base / trajectory_name(i)
             partial = base / f".{final.name}.partial"
-            old = base / f".{final.name}.old"
             key = f"{cfg.env}/{cfg.difficulty}/{final.name}"
             bar.update(task, description=f"synth {key}")
 
@@ -220,12 +250,7 @@ def write_synth(out_root: Path, cfg: SynthConfig, progress: bool = True) -> Synt
                 bar.update(task, fps=f"{speed:.1f} fr/s" if speed else "")
 
             write_trajectory(fixture(cfg.seed, cfg.env, i, cfg.size), cfg.frames, cfg.rate_hz, partial, tick)
-            # the order below keeps "folder present => its record describes it" true at every step
-            if final.exists():  # --overwrite: move the old copy aside first
-                final.rename(old)
-            _write_record(record_path(out_root, cfg.env, cfg.difficulty, final.name), synth_record(cfg, i))
-            partial.rename(final)
-            if old.exists():
-                shutil.rmtree(old)
+            commit(partial, final, record_path(out_root, cfg.env, cfg.difficulty, final.name),
+                   synth_record(cfg, i))
             report.written.append(final)
     return report
