@@ -25,7 +25,8 @@ One ``update(gray_t, params)`` (OpenVINS TrackKLT::feed_monocular, monocular, no
       ``params.patch_size``, levels ``min(pyr_levels, OpenCV's limit for that window)``.
    c. ``ransac``: if at least ``config.ransac_min_points`` points went into KLT, RANSAC
       fundamental matrix on all of them (KLT failures included, as OpenVINS does) in normalised
-      coordinates ``((u - cx) / fx, (v - cy) / fy)`` with threshold
+      coordinates ``((u - cx) / fx, (v - cy) / fy)`` (for a distorted camera: the undistorted
+      normalised points of the ``undistort`` function, as OpenVINS does) with threshold
       ``params.ransac_px / max(fx, fy)`` (0 means OpenCV's fallback, 3 normalised units: no
       rejection in practice) and ``config.ransac_confidence``; else skipped.
    d. A track survives if KLT status, RANSAC inlier (or RANSAC skipped) and its new position is
@@ -110,17 +111,22 @@ class KLTFrontend:
 
     Args:
         config: fixed settings.
-        K: (3, 3) camera matrix in px (fx = K[0, 0], fy = K[1, 1], cx = K[0, 2], cy = K[1, 2]);
-            images are assumed undistorted.
+        K: (3, 3) camera matrix in px (fx = K[0, 0], fy = K[1, 1], cx = K[0, 2], cy = K[1, 2]).
+        undistort: for a distorted camera, a function (N, 2) distorted px -> (N, 2) normalised
+            undistorted coordinates (``vo_data.datasets.camera.CameraModel.undistort``, OpenCV's
+            ``undistortPoints`` / ``fisheye.undistortPoints`` as OpenVINS calls them). Tracking
+            stays in distorted pixels; only RANSAC sees undistorted points, with the same
+            ``ransac_px / max(fx, fy)`` threshold. None: the images are undistorted (pinhole K).
     """
 
-    def __init__(self, config: FrontendConfig, K: np.ndarray) -> None:
+    def __init__(self, config: FrontendConfig, K: np.ndarray, undistort=None) -> None:
         K = np.asarray(K, dtype=np.float64)
         if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
             raise ValueError(f"K must be a finite (3, 3) camera matrix with fx, fy > 0, got {K!r}")
         self.config = config
         self.K = K
         self._fx, self._fy, self._cx, self._cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        self._undistort = undistort
         self._detector = GridDetector(config)
         self._clahe = (cv2.createCLAHE(config.clahe_clip_limit, (config.clahe_tiles,) * 2)
                        if config.histogram is HistogramMethod.CLAHE else None)
@@ -249,7 +255,10 @@ class KLTFrontend:
             params=params, frame_index=self._frame)
 
     def _normalise(self, pts: np.ndarray) -> np.ndarray:
-        """(N, 2) px -> normalised image coordinates, float32 (what OpenCV RANSAC uses)."""
+        """(N, 2) px -> normalised (undistorted, when the camera is) image coordinates, float32
+        (what OpenCV RANSAC uses)."""
+        if self._undistort is not None:
+            return np.asarray(self._undistort(pts), dtype=np.float32).reshape(-1, 2)
         out = np.empty(pts.shape, np.float64)
         out[:, 0] = (pts[:, 0] - self._cx) / self._fx
         out[:, 1] = (pts[:, 1] - self._cy) / self._fy
