@@ -22,6 +22,7 @@ import numpy as np
 import yaml
 from scipy.spatial.transform import Rotation
 
+from vo_data import atomic
 from vo_data.datasets.camera import CameraModel
 from vo_data.datasets.sequence import ImuNoise
 from vo_data.geometry import invert_se3
@@ -167,4 +168,4 @@ def write_texts(fmt: str, folder: Path, camera: CameraModel, camera_hz: float, s
                  [" ".join([str(i), seconds_text(t)] + [_num(v) for v in (*p[i], *q[i])]) for i, t in enumerate(gt_ns)])
     calib = Path(calib_path) if calib_path is not None else uzh_calib_path(folder)
     calib.parent.mkdir(parents=True, exist_ok=True)
-    calib.write_text(_kalibr_yaml(camera, "/snappy_cam/stereo_l"))
+    atomic.write_text(calib, _kalibr_yaml(camera, "/snappy_cam/stereo_l"))  # outside the partial folder
