@@ -186,6 +186,8 @@ def synth(
                                    "white noise and bias random walk at the dataset's densities."),
     blank: str = typer.Option(None, "--blank", help="euroc/tumvi/uzhfpv: START:END seconds of flat grey "
                               "(textureless) frames, e.g. 10:11.5."),
+    rest_s: float = typer.Option(0.0, "--rest-s", help="euroc/tumvi/uzhfpv: seconds standing still at "
+                                 "the start (then a smooth 1 s ramp onto the trajectory)."),
 ) -> None:
     """Render fixture scenes (textured room + boxes) as raw trajectories in the TartanAirV2 layout,
     or as EuRoC / TUM-VI / UZH-FPV sequences (--format).
@@ -210,7 +212,7 @@ def synth(
                 raise UserError(f"--blank {blank!r}: expected START:END seconds, e.g. 10:11.5") from None
             window = (a, b)
         dcfg = DatasetSynthConfig(format=fmt, sequences=sequences, duration_s=duration_s, seed=seed,
-                                  imu_noise=imu_noise, blank_s=window, overwrite=overwrite)
+                                  imu_noise=imu_noise, blank_s=window, rest_s=rest_s, overwrite=overwrite)
         report = write_dataset_synth(out_root, dcfg, progress=not quiet)
         print(f"{out_root}: {len(report.written)} {fmt} sequences written, {len(report.skipped)} already "
               f"complete ({duration_s:g} s each, seed {seed})")

@@ -45,6 +45,8 @@ class DatasetSynthConfig:
         seed: base seed (scene, trajectory and IMU noise); same seed, same bytes.
         imu_noise: add white noise and bias random walks at the dataset's densities.
         blank_s: (start, end) seconds of a textureless stretch (flat grey frames), or None.
+        rest_s: seconds the rig stands still at the start (then it accelerates smoothly onto the
+            trajectory over 1 s), for VIOs that initialise from rest; 0 = moving from the start.
         overwrite: replace existing sequences written with other parameters.
     """
 
@@ -54,6 +56,7 @@ class DatasetSynthConfig:
     seed: int = 0
     imu_noise: bool = True
     blank_s: tuple[float, float] | None = None
+    rest_s: float = 0.0
     overwrite: bool = False
 
     def __post_init__(self) -> None:
@@ -61,6 +64,7 @@ class DatasetSynthConfig:
         check_range("sequences", self.sequences, 1, 100)
         check_range("duration_s", self.duration_s, 0.2, 3600.0)
         check_range("seed", self.seed, 0, 2**63 - 1)
+        check_range("rest_s", self.rest_s, 0.0, self.duration_s)
         if self.blank_s is not None:
             a, b = self.blank_s
             check_range("blank start", a, 0.0, self.duration_s)
@@ -76,7 +80,7 @@ def sequence_name(fmt: str, index: int) -> str:
 def _record(cfg: DatasetSynthConfig, index: int) -> dict:
     return {"generator": "vo_data.synth.datasets", "synth_version": SYNTH_VERSION, "format": cfg.format,
             "index": index, "seed": cfg.seed, "duration_s": cfg.duration_s, "imu_noise": cfg.imu_noise,
-            "blank_s": list(cfg.blank_s) if cfg.blank_s else None}
+            "blank_s": list(cfg.blank_s) if cfg.blank_s else None, "rest_s": cfg.rest_s}
 
 
 def _grid_rays(camera):
@@ -111,7 +115,7 @@ def write_sequence(cfg: DatasetSynthConfig, index: int, folder: Path, on_frame=N
     prof = PROFILES[cfg.format]
     cam = prof.camera
     fx = fixture(cfg.seed, f"synth-{cfg.format}", index, (cam.width, cam.height))
-    rig = Rig(fx, cam, prof.noise.gravity_m_s2)
+    rig = Rig(fx, cam, prof.noise.gravity_m_s2, cfg.rest_s)
     start = prof.start_ns
     # images at true (IMU-clock) times tau_k; their stamps are in the camera clock: tau - offset
     shift_ns = round(cam.time_offset_s * 1e9)
@@ -134,7 +138,7 @@ def write_sequence(cfg: DatasetSynthConfig, index: int, folder: Path, on_frame=N
         if cfg.blank_s is not None and cfg.blank_s[0] <= t_true < cfg.blank_s[1]:
             grey = np.full((cam.height, cam.width), FLAT_GREY, np.uint8)
         else:
-            rgb, _ = render_view(fx.scene, fx.pose_at(t_true), cam.K, cam.width, cam.height, rays=rays)
+            rgb, _ = render_view(fx.scene, rig.T_ned_cam_at(t_true), cam.K, cam.width, cam.height, rays=rays)
             grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
         write_image(cfg.format, folder / image_relpath(cfg.format, k, int(stamp)), grey)
         if on_frame is not None:

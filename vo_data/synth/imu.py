@@ -31,25 +31,42 @@ DIFF_STEP_S = 2e-3
 T_WORLD_NED = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
+RAMP_S = 1.0
+
+
+def rest_warp(t_s: np.ndarray, rest_s: float, ramp_s: float = RAMP_S) -> np.ndarray:
+    """Trajectory time for clock time t: 0 while at rest (t < rest_s), then a C3 ramp-up of
+    ``ramp_s`` seconds (its rate is the quintic smoothstep, 0 -> 1), then ``t - rest_s - ramp_s/2``.
+    ``rest_s = 0`` is the identity (the rig moves from the first sample)."""
+    t = np.asarray(t_s, dtype=np.float64)
+    if rest_s <= 0:
+        return t
+    x = np.clip((t - rest_s) / ramp_s, 0.0, 1.0)
+    ramp = ramp_s * x**4 * (x * x - 3 * x + 2.5)
+    return np.where(t >= rest_s + ramp_s, t - rest_s - ramp_s / 2, ramp)
+
+
 @dataclass(frozen=True)
 class Rig:
-    """A fixture trajectory carried by a camera + IMU rig."""
+    """A fixture trajectory carried by a camera + IMU rig (optionally at rest for ``rest_s``
+    seconds first, then accelerating smoothly onto the trajectory)."""
 
     fixture: Fixture
     camera: CameraModel
     gravity_m_s2: float = 9.81
+    rest_s: float = 0.0
+
+    def T_ned_cam_at(self, t_s: np.ndarray) -> np.ndarray:
+        """(...,4,4) the fixture renderer's camera pose (NED world) at clock times t_s."""
+        return self.fixture.pose_at(rest_warp(t_s, self.rest_s))
 
     def T_world_cam(self, t_s: np.ndarray) -> np.ndarray:
         """(...,4,4) camera -> dataset world (z-up) at times t_s (seconds from the start)."""
-        return T_WORLD_NED @ self.fixture.pose_at(t_s)
+        return T_WORLD_NED @ self.T_ned_cam_at(t_s)
 
     def T_world_body(self, t_s: np.ndarray) -> np.ndarray:
         """(...,4,4) body (IMU) -> dataset world."""
         return self.T_world_cam(t_s) @ invert_se3(self.camera.T_body_cam_matrix)
-
-    def T_ned_cam(self, T_world_body: np.ndarray) -> np.ndarray:
-        """The fixture renderer's camera pose (NED world) from a body pose in the dataset world."""
-        return invert_se3(T_WORLD_NED) @ T_world_body @ self.camera.T_body_cam_matrix
 
     def kinematics(self, t_s: np.ndarray) -> tuple[np.ndarray, ...]:
         """(omega_body (N,3) rad/s, specific force (N,3) m/s^2 in the body frame, v_world (N,3) m/s)

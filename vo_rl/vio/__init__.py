@@ -1,0 +1,5 @@
+"""A monocular-inertial VIO (GTSAM) fed by the KLT frontend, on camera + IMU store sequences.
+
+:mod:`vo_rl.vio.estimator` is the smoother, :mod:`vo_rl.vio.run` runs frontend + VIO over a store
+sequence and scores it (ATE, frontend runtime, feature starvation); ``vo-rl vio`` is its CLI.
+"""

@@ -1,0 +1,288 @@
+"""A monocular-inertial VIO on GTSAM fed by our KLT frontend's tracks.
+
+Per keyframe j (images are keyframes at most every ``1 / keyframe_hz`` s; the frontend runs on
+every image):
+
+- states X(j) (body pose), V(j) (world velocity), B(j) (IMU biases), world z-up, gravity (0,0,-g);
+- a ``CombinedImuFactor`` from the IMU samples between keyframes j-1 and j
+  (``PreintegratedCombinedMeasurements``, continuous-time covariances = the dataset's densities²);
+- for each track seen at >= 2 keyframes inside the window: a new ``SmartProjectionPoseFactor``
+  with all its observations in the window, replacing the one it had (removed in the same update),
+  never one with measurements added in place; measurements are the frontend's points undistorted
+  to normalised coordinates (the camera model's ``undistort``) with a unit ``Cal3_S2`` and
+  ``body_P_sensor = T_body_cam``; sigma = ``pixel_sigma / f``;
+- outliers: the frontend's RANSAC, then the smart factors' dynamic outlier rejection (a
+  triangulation whose reprojection error exceeds ``outlier_px``) and landmark distance threshold;
+- ``IncrementalFixedLagSmoother`` over ``lag_s`` seconds. A rebuilt factor only uses keyframes
+  younger than ``lag_s - 1.5 / keyframe_hz``, so the factor it replaces never touches a key the
+  smoother has marginalised.
+
+Initialisation (``init``):
+
+- ``rest``: the first ``rest_window_s`` of IMU must be static (accelerometer norm within
+  ``rest_accel_tol`` of g and gyro below ``rest_gyro_tol``): attitude from the mean specific force
+  (roll and pitch; yaw = 0), gyro bias = mean gyro, velocity 0.
+- ``gt``: pose and velocity from the ground truth at the first keyframe (for sequences that start
+  in motion; this uses ground truth and is reported as such).
+
+The estimate kept for each keyframe is the online one (right after its update).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vo_data.datasets.camera import CameraModel
+from vo_data.datasets.sequence import ImuNoise
+from vo_data.errors import UserError
+
+INITS = ("rest", "gt")
+
+
+@dataclass(frozen=True)
+class VioConfig:
+    """Settings of the VIO (defaults tuned on the fixtures; see docs/vio.md)."""
+
+    keyframe_hz: float = 10.0
+    lag_s: float = 2.0
+    pixel_sigma: float = 1.0
+    outlier_px: float = 10.0
+    landmark_max_m: float = 40.0
+    min_track_keyframes: int = 2
+    init: str = "rest"
+    rest_window_s: float = 0.5
+    rest_accel_tol: float = 0.3
+    rest_gyro_tol: float = 0.05
+    prior_velocity_sigma: float = 0.05
+    prior_bias_accel_sigma: float = 0.1
+    prior_bias_gyro_sigma: float = 0.01
+    imu_noise_scale: float = 1.0
+    integration_sigma: float = 1e-4
+
+    def __post_init__(self) -> None:
+        if self.init not in INITS:
+            raise UserError(f"--init {self.init!r}; expected one of {INITS}")
+        if not (0 < self.keyframe_hz <= 100) or self.lag_s * self.keyframe_hz < 4:
+            raise UserError(f"keyframe_hz {self.keyframe_hz} / lag_s {self.lag_s}: expected a window of "
+                            "at least 4 keyframes")
+
+
+@dataclass
+class VioResult:
+    """Online estimates at the keyframes, and what each update cost."""
+
+    stamp_ns: np.ndarray
+    T_world_body: np.ndarray
+    velocity: np.ndarray
+    step_s: np.ndarray
+    n_smart: np.ndarray
+    init: str
+    notes: list[str] = field(default_factory=list)
+
+
+def _gravity_attitude(f_body: np.ndarray) -> np.ndarray:
+    """R_world_body with zero yaw that maps the mean specific force onto +z."""
+    from scipy.spatial.transform import Rotation
+
+    z = f_body / np.linalg.norm(f_body)
+    # rotation taking z (body) to e3 (world), then remove its yaw
+    axis = np.cross(z, [0.0, 0.0, 1.0])
+    s, c = np.linalg.norm(axis), float(z[2])
+    rv = axis / s * np.arctan2(s, c) if s > 1e-12 else np.zeros(3)
+    R = Rotation.from_rotvec(rv)
+    yaw = R.as_euler("ZYX")[0]
+    return (Rotation.from_euler("Z", -yaw) * R).as_matrix()
+
+
+class Vio:
+    """The estimator. Feed images with :meth:`add_frame` in order, then :meth:`result`.
+
+    Args:
+        camera: the camera model (its ``time_offset_s`` moves camera stamps onto the IMU clock).
+        noise: IMU noise figures (continuous-time densities).
+        imu_stamp_ns, gyro, accel: all IMU samples (N,), (N,3), (N,3).
+        config: settings.
+        gt: (stamp_ns, T_world_body, v_world or None) for ``init = "gt"``.
+    """
+
+    def __init__(self, camera: CameraModel, noise: ImuNoise, imu_stamp_ns: np.ndarray, gyro: np.ndarray,
+                 accel: np.ndarray, config: VioConfig = VioConfig(), gt=None) -> None:
+        import gtsam
+
+        self.g = gtsam
+        self.cfg = config
+        self.camera = camera
+        self.imu_t = np.asarray(imu_stamp_ns, np.int64)
+        self.gyro = np.asarray(gyro, np.float64)
+        self.accel = np.asarray(accel, np.float64)
+        self.gt = gt
+        self.offset_ns = int(round(camera.time_offset_s * 1e9))
+        self.gravity = float(noise.gravity_m_s2)
+        p = gtsam.PreintegrationCombinedParams.MakeSharedU(noise.gravity_m_s2)
+        sc = config.imu_noise_scale ** 2
+        p.setAccelerometerCovariance(np.eye(3) * noise.accel_noise_density ** 2 * sc)
+        p.setGyroscopeCovariance(np.eye(3) * noise.gyro_noise_density ** 2 * sc)
+        p.setIntegrationCovariance(np.eye(3) * config.integration_sigma ** 2)
+        p.setBiasAccCovariance(np.eye(3) * noise.accel_random_walk ** 2 * sc)
+        p.setBiasOmegaCovariance(np.eye(3) * noise.gyro_random_walk ** 2 * sc)
+        self.pim_params = p
+        f = camera.max_focal_px
+        self.K = gtsam.Cal3_S2(1.0, 1.0, 0.0, 0.0, 0.0)
+        self.body_P_cam = gtsam.Pose3(camera.T_body_cam_matrix)
+        self.meas_noise = gtsam.noiseModel.Isotropic.Sigma(2, config.pixel_sigma / f)
+        sp = gtsam.SmartProjectionParams()
+        sp.setDegeneracyMode(gtsam.DegeneracyMode.ZERO_ON_DEGENERACY)
+        sp.setLinearizationMode(gtsam.LinearizationMode.HESSIAN)
+        sp.setLandmarkDistanceThreshold(config.landmark_max_m)
+        sp.setDynamicOutlierRejectionThreshold(config.outlier_px / f)
+        sp.setRankTolerance(1e-9)
+        self.smart_params = sp
+        ip = gtsam.ISAM2Params()
+        ip.setRelinearizeThreshold(0.01)
+        ip.relinearizeSkip = 1
+        ip.cacheLinearizedFactors = False
+        ip.findUnusedFactorSlots = False
+        self.smoother = gtsam.IncrementalFixedLagSmoother(config.lag_s, ip)
+        self.kf_t: list[int] = []          # keyframe stamps on the IMU clock, ns
+        self.tracks: dict[int, list[tuple[int, np.ndarray]]] = {}
+        self.factor_of: dict[int, int] = {}  # track id -> its smart factor's slot in the smoother
+        self.state = None
+        self.bias = None
+        self.out_t: list[int] = []
+        self.out_T: list[np.ndarray] = []
+        self.out_v: list[np.ndarray] = []
+        self.step_s: list[float] = []
+        self.n_smart: list[int] = []
+        self.notes: list[str] = []
+
+    # ------------------------------------------------------------------ IMU
+    def _preintegrate(self, t0: int, t1: int):
+        """Preintegrated measurements over [t0, t1] ns (sample i held over [t_i, t_i+1])."""
+        pim = self.g.PreintegratedCombinedMeasurements(self.pim_params, self.bias)
+        t = self.imu_t
+        i0 = max(int(np.searchsorted(t, t0, side="right")) - 1, 0)
+        i1 = int(np.searchsorted(t, t1, side="left"))
+        if i1 >= len(t) or t[i0] > t0:
+            raise UserError(f"the IMU does not cover {t0}..{t1} ns; expected samples around every image")
+        for i in range(i0, i1):
+            a, b = max(int(t[i]), t0), min(int(t[i + 1]), t1)
+            if b > a:
+                pim.integrateMeasurement(self.accel[i], self.gyro[i], (b - a) * 1e-9)
+        return pim
+
+    def _initial_state(self, t_ns: int):
+        g = self.g
+        cfg = self.cfg
+        if cfg.init == "gt":
+            if self.gt is None:
+                raise UserError("--init gt: the sequence has no ground truth")
+            gt_t, gt_T, gt_v = self.gt
+            j = int(np.argmin(np.abs(gt_t - t_ns)))
+            if abs(int(gt_t[j]) - t_ns) > 20_000_000:
+                raise UserError(f"--init gt: no ground truth within 20 ms of the first keyframe ({t_ns} ns); "
+                                "ground truth starts later (pickup): expected --init rest, or a sequence "
+                                "whose ground truth covers its start")
+            if gt_v is not None:
+                v = gt_v[j]
+            else:
+                k = min(max(j, 1), len(gt_t) - 2)
+                v = (gt_T[k + 1, :3, 3] - gt_T[k - 1, :3, 3]) / ((gt_t[k + 1] - gt_t[k - 1]) * 1e-9)
+            self.notes.append("initialised from ground truth (pose and velocity at the first keyframe)")
+            return g.Pose3(gt_T[j]), np.asarray(v, np.float64), g.imuBias.ConstantBias()
+        win = (self.imu_t >= t_ns - int(cfg.rest_window_s * 1e9)) & (self.imu_t <= t_ns)
+        if win.sum() < 5:
+            win = (self.imu_t >= t_ns) & (self.imu_t <= t_ns + int(cfg.rest_window_s * 1e9))
+        f, w = self.accel[win], self.gyro[win]
+        g_mag = self.gravity
+        if (np.abs(np.linalg.norm(f, axis=1) - g_mag).max() > cfg.rest_accel_tol
+                or np.abs(w - w.mean(0)).max() > cfg.rest_gyro_tol + 0.0):
+            raise UserError(f"--init rest: the IMU is not static around the first image (|a| varies "
+                            f"from g by {np.abs(np.linalg.norm(f, axis=1) - g_mag).max():.2f} m/s^2); "
+                            "expected a sequence starting at rest, or --init gt")
+        R = _gravity_attitude(f.mean(0))
+        bias = g.imuBias.ConstantBias(np.zeros(3), w.mean(0))
+        self.notes.append(f"initialised from rest ({int(win.sum())} IMU samples: gravity attitude, gyro bias)")
+        return g.Pose3(g.Rot3(R), np.zeros(3)), np.zeros(3), bias
+
+    # ------------------------------------------------------------------ frames
+    def add_frame(self, cam_stamp_ns: int, ids: np.ndarray, pts_px: np.ndarray) -> bool:
+        """One image's live tracks (ids, distorted pixels). Returns True when it became a keyframe."""
+        from gtsam.symbol_shorthand import B, V, X
+
+        g = self.g
+        cfg = self.cfg
+        t_ns = int(cam_stamp_ns) + self.offset_ns
+        if self.kf_t and t_ns - self.kf_t[-1] < int(1e9 / cfg.keyframe_hz) - 1_000_000:
+            return False
+        t_start = time.perf_counter()
+        j = len(self.kf_t)
+        norm = self.camera.undistort(pts_px) if len(pts_px) else np.zeros((0, 2))
+        new_f, new_v = g.NonlinearFactorGraph(), g.Values()
+        stamps = {}
+        if j == 0:
+            pose, vel, bias = self._initial_state(t_ns)
+            self.bias = bias
+            new_f.add(g.PriorFactorPose3(X(0), pose, g.noiseModel.Diagonal.Sigmas(
+                np.array([1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3]))))
+            new_f.add(g.PriorFactorVector(V(0), vel, g.noiseModel.Isotropic.Sigma(3, cfg.prior_velocity_sigma)))
+            new_f.add(g.PriorFactorConstantBias(B(0), bias, g.noiseModel.Diagonal.Sigmas(np.array(
+                [cfg.prior_bias_accel_sigma] * 3 + [cfg.prior_bias_gyro_sigma] * 3))))
+            self.state = g.NavState(pose, vel)
+        else:
+            pim = self._preintegrate(self.kf_t[-1], t_ns)
+            new_f.add(g.CombinedImuFactor(X(j - 1), V(j - 1), X(j), V(j), B(j - 1), B(j), pim))
+            self.state = pim.predict(self.state, self.bias)
+        new_v.insert(X(j), self.state.pose())
+        new_v.insert(V(j), self.state.velocity())
+        new_v.insert(B(j), self.bias)
+        t_s = t_ns * 1e-9
+        stamps.update({X(j): t_s, V(j): t_s, B(j): t_s})
+        self.kf_t.append(t_ns)
+
+        # tracks: record this keyframe's observations, rebuild the factors of the tracks seen now
+        seen = set()
+        for tid, xy in zip(np.asarray(ids, np.int64).tolist(), norm):
+            self.tracks.setdefault(tid, []).append((j, np.asarray(xy, np.float64)))
+            seen.add(tid)
+        for tid in [t for t in self.tracks if t not in seen]:  # ended: its last factor stays
+            del self.tracks[tid]
+            self.factor_of.pop(tid, None)
+        window_ns = int((cfg.lag_s - 1.5 / cfg.keyframe_hz) * 1e9)
+        oldest = next(k for k, tk in enumerate(self.kf_t) if tk >= t_ns - window_ns)
+        remove, added = [], []
+        for tid in sorted(seen):
+            obs = [(k, xy) for k, xy in self.tracks[tid] if k >= oldest]
+            self.tracks[tid] = obs
+            if len(obs) < cfg.min_track_keyframes:
+                continue
+            f = g.SmartProjectionPoseFactorCal3_S2(self.meas_noise, self.K, self.body_P_cam, self.smart_params)
+            for k, xy in obs:
+                f.add(g.Point2(*xy), X(k))
+            if tid in self.factor_of:
+                remove.append(self.factor_of.pop(tid))
+            new_f.add(f)
+            added.append(tid)
+        self.smoother.update(new_f, new_v, stamps, remove)
+        idx = list(self.smoother.getISAM2Result().getNewFactorsIndices())
+        for tid, slot in zip(added, idx[len(idx) - len(added):]):
+            self.factor_of[tid] = slot
+        est = self.smoother.calculateEstimate()
+        pose = est.atPose3(X(j))
+        vel = est.atVector(V(j))
+        self.bias = est.atConstantBias(B(j))
+        self.state = g.NavState(pose, vel)
+        self.out_t.append(t_ns)
+        self.out_T.append(pose.matrix())
+        self.out_v.append(np.asarray(vel))
+        self.step_s.append(time.perf_counter() - t_start)
+        self.n_smart.append(len(added))
+        return True
+
+    def result(self) -> VioResult:
+        """The online keyframe estimates, stamped on the IMU clock (the ground truth's)."""
+        return VioResult(np.asarray(self.out_t, np.int64), np.asarray(self.out_T).reshape(-1, 4, 4),
+                         np.asarray(self.out_v).reshape(-1, 3), np.asarray(self.step_s),
+                         np.asarray(self.n_smart), self.cfg.init, list(self.notes))
