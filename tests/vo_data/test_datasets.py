@@ -242,7 +242,7 @@ def test_noise_figures_read_from_files(converted):
 def test_validate_and_resume_and_same_bytes(raw, converted, tmp_path, monkeypatch, capsys):
     for fmt in FORMATS:
         code, out, _ = run_vo_data(monkeypatch, capsys, "validate", converted[fmt])
-        assert code == 0 and out.strip().endswith("valid")
+        assert code == 0 and ": valid" in out.strip().splitlines()[-1]
     url = str(tmp_path / "again.zarr")
     code, out, _ = run_vo_data(monkeypatch, capsys, "convert", raw["euroc"], url)
     assert code == 0 and "1 converted" in out
