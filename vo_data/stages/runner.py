@@ -109,7 +109,8 @@ def finished_frames(root, key: str, stage: str, config: dict, where: str, done: 
     if record is not None and record.get("config") != config:
         raise UserError(f"{where}: already {done} with {record.get('config')}; expected the same "
                         f"options as now ({config}); {hint}")
-    lost = [name for name in store.base_arrays(0, 1, 1) if name not in group]
+    base = store.camera_imu_arrays(0, 1, 1, 0, 0) if store.is_camera_imu(group) else store.base_arrays(0, 1, 1)
+    lost = [name for name in base if name not in group]
     if lost:
         raise UserError(f"{where}: marked complete but its arrays {lost} are gone; expected every base "
                         "array (the store is damaged: run `vo-data validate`, delete this trajectory "
