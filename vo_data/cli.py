@@ -17,7 +17,8 @@ app = make_app("vo-data", "TartanAirV2-layout trajectories -> chunked Zarr store
 @app.command()
 def convert(
     raw_root: str = typer.Argument(..., help="Raw TartanAirV2 data: a root of environments, one "
-                                   "environment, one Data_* folder or one trajectory folder."),
+                                   "environment, one Data_* folder or one trajectory folder; or an "
+                                   "HDF5 file written by `vo-data export` (or in its layout)."),
     store: str = typer.Argument(..., help="Output Zarr v3 store: a local path or a URL zarr accepts "
                                 "(s3://..., memory://...). An existing store is resumed."),
     workers: int = typer.Option(1, "--workers", min=1, help="Local dask worker processes "
@@ -26,13 +27,37 @@ def convert(
                                   "(tcp://host:8786) to use instead of a local cluster."),
     intrinsics: str = typer.Option(None, "--intrinsics", help="fx,fy,cx,cy in pixels (default: the "
                                    "90-degree TartanAir pinhole, fx = fy = W/2, cx = (W-1)/2, cy = (H-1)/2)."),
-    rate_hz: float = typer.Option(10.0, "--rate-hz", help="Frame rate of the raw data, Hz."),
+    rate_hz: float = typer.Option(None, "--rate-hz", help="Frame rate of the raw data, Hz "
+                                  "[default: 10]."),
     chunk_frames: int = typer.Option(8, "--chunk-frames", help="Frames per chunk of the image arrays."),
-    camera: str = typer.Option("lcam_front", "--camera", help="Raw camera id to read."),
+    camera: str = typer.Option(None, "--camera", help="Raw camera id to read [default: lcam_front]."),
 ) -> None:
-    """Stream every raw trajectory under RAW_ROOT into one chunked Zarr store (resumable)."""
+    """Stream every raw trajectory under RAW_ROOT into one chunked Zarr store (resumable).
+
+    RAW_ROOT may also be an HDF5 file (`vo-data export`): its trajectories are read back into the
+    store, array for array, checked like `vo-data validate` before each is marked complete.
+    """
+    from pathlib import Path
+
+    if Path(raw_root).is_file():
+        from vo_data.stages.import_h5 import ImportConfig, import_h5
+
+        given = [o for o, v in (("--intrinsics", intrinsics), ("--rate-hz", rate_hz), ("--camera", camera))
+                 if v is not None]
+        if given:
+            raise UserError(f"{raw_root}: {', '.join(given)} apply to raw folders only; expected none "
+                            "with an HDF5 file (it carries its own K, rate and camera)")
+        report = import_h5(raw_root, store, ImportConfig(chunk_frames=chunk_frames), workers=workers,
+                           scheduler=scheduler)
+        report.print_summary(store)
+        if report.failures:
+            raise typer.Exit(UserError.exit_code)
+        return
+
     from vo_data.stages.convert import ConvertConfig, convert as run_convert
 
+    rate_hz = 10.0 if rate_hz is None else rate_hz
+    camera = "lcam_front" if camera is None else camera
     values = None
     if intrinsics is not None:
         try:
@@ -180,6 +205,38 @@ def upsample(
     report = run_upsample(in_store, out_store, cfg, trajectories=trajectory or None,
                           workers=workers, scheduler=scheduler)
     report.print_summary(out_store, f" to {rate_hz:g} Hz")
+    if report.failures:
+        raise typer.Exit(UserError.exit_code)
+
+
+@app.command()
+def export(
+    store: str = typer.Argument(..., help="A vo-adapt Zarr store (path or URL)."),
+    out: str = typer.Argument(..., help="HDF5 file to write (one file; written under a temporary "
+                              "name and renamed when whole)."),
+    trajectory: list[str] = typer.Option(None, "--trajectory", help="Only this trajectory key "
+                                         "(env/difficulty/name); repeatable. Default: every complete one."),
+    arrays: list[str] = typer.Option(None, "--arrays", help="Only these arrays: names or groups "
+                                     "(rgb, depth_m, images, images/blur, ...); repeatable or "
+                                     "comma-separated. Default: every complete array."),
+    compression: str = typer.Option("auto", "--compression", help="HDF5 filter: auto (measured "
+                                    "per array, docs/export.md), none, lzf or gzip-0..9, each "
+                                    "optionally prefixed shuffle+."),
+    chunk_frames: int = typer.Option(1, "--chunk-frames", help="Frames per HDF5 chunk of the image "
+                                     "datasets (1: a reader decodes only the frames it reads)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing OUT that is not "
+                                   "this same export (default: refuse; the same export is skipped)."),
+) -> None:
+    """Write trajectories of STORE to one HDF5 file whose groups mirror the store (h5py, gzip/lzf).
+
+    Read it back with `vo-data convert OUT STORE`; read it with plain h5py as in docs/export.md.
+    """
+    from vo_data.stages.export import ExportConfig, export as run_export
+
+    names = tuple(a.strip() for spec in (arrays or []) for a in spec.split(",") if a.strip())
+    cfg = ExportConfig(arrays=names, compression=compression, chunk_frames=chunk_frames)
+    report = run_export(store, out, cfg, trajectories=trajectory or None, overwrite=overwrite)
+    report.print_summary(out)
     if report.failures:
         raise typer.Exit(UserError.exit_code)
 

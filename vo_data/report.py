@@ -23,12 +23,6 @@ MASK_CODES = tuple(int(c) for c in FlowMask)
 ROTATION_TOL = 1e-6
 
 
-def _arrays(group: zarr.Group) -> Iterator[tuple[str, zarr.Array]]:
-    """Every array under a trajectory group, nested ones as ``images/blur``, sorted by name."""
-    found = [(name, node) for name, node in group.members(max_depth=None) if isinstance(node, zarr.Array)]
-    return iter(sorted(found, key=lambda x: x[0]))
-
-
 def _codec_names(arr: zarr.Array) -> list[str]:
     out = []
     for c in arr.compressors:
@@ -60,7 +54,7 @@ def store_summary(url: str) -> dict[str, Any]:
     for key in store.list_trajectories(root, complete_only=False):
         g = root[key]
         arrays = {}
-        for name, arr in _arrays(g):
+        for name, arr in store.arrays(g):
             stored = int(arr.nbytes_stored())
             arrays[name] = {
                 "shape": list(arr.shape), "dtype": str(arr.dtype), "chunks": list(arr.chunks),
@@ -222,18 +216,22 @@ def _check_values(where: str, name: str, arr: zarr.Array) -> list[str]:
     return faults
 
 
-def validate_trajectory(url: str, key: str, g: zarr.Group) -> list[str]:
-    """Faults of one trajectory group: one line each, empty when it keeps the contract."""
+def validate_trajectory(url: str, key: str, g: zarr.Group, expect_complete: bool = True) -> list[str]:
+    """Faults of one trajectory group: one line each, empty when it keeps the contract.
+
+    ``url`` is what the messages name (the store, or the file a stage is copying from);
+    ``expect_complete=False`` checks a group its writer has not marked complete yet.
+    """
     where = f"{url}/{key}"
     faults = []
-    if not store.is_complete(g):
+    if expect_complete and not store.is_complete(g):
         faults.append(f"{where}: incomplete (complete = false); expected a finished group: rerun the "
                       "stage that writes it")
     attr_faults = _check_attrs(where, g)
     faults += attr_faults
     if any("attrs lack" in f or "width/height" in f for f in attr_faults):
         return faults
-    arrays = dict(_arrays(g))
+    arrays = dict(store.arrays(g))
     if "stamp_s" not in arrays:
         return faults + [f"{where}: no stamp_s array; expected stamp_s (T,) float64"]
     t = arrays["stamp_s"].shape[0]
@@ -250,7 +248,7 @@ def validate_trajectory(url: str, key: str, g: zarr.Group) -> list[str]:
             continue
         if arr.shape[:1] != (t,):
             faults.append(f"{where}/{name}: {arr.shape[0] if arr.ndim else 0} frames; expected T = {t}")
-        if not store.is_array_complete(g, name):
+        if expect_complete and not store.is_array_complete(g, name):
             faults.append(f"{where}/{name}: incomplete (complete = false); expected a finished array")
         faults += _check_values(where, name, arr)
     return faults

@@ -100,11 +100,15 @@ def codecs_for(name: str, dtype: np.dtype) -> tuple[Any, ...]:
     return _FALLBACK_FLOAT if np.dtype(dtype).kind == "f" else _FALLBACK_INT
 
 
+def is_record(name: str, shape: tuple[int, ...]) -> bool:
+    """Whether an array is a per-frame record ((T,), (T,D), :data:`RECORD_ARRAYS`), not images."""
+    return len(shape) <= 2 or name in RECORD_ARRAYS
+
+
 def time_chunk(name: str, shape: tuple[int, ...], chunk_frames: int) -> int:
     """Frames per chunk along time: ``chunk_frames`` for images (T,H,W[,C]), a long chunk for
-    per-frame records ((T,), (T,D), :data:`RECORD_ARRAYS`); clipped to T, never 0."""
-    record = len(shape) <= 2 or name in RECORD_ARRAYS
-    n = max(chunk_frames, RECORD_CHUNK_FRAMES) if record else chunk_frames
+    per-frame records (:func:`is_record`); clipped to T, never 0."""
+    n = max(chunk_frames, RECORD_CHUNK_FRAMES) if is_record(name, shape) else chunk_frames
     return max(1, min(n, shape[0]))
 
 
@@ -317,6 +321,7 @@ def begin_trajectory(
     attrs: Mapping[str, Any],
     arrays: Mapping[str, tuple[tuple[int, ...], Any]],
     chunk_frames: int = DEFAULT_CHUNK_FRAMES,
+    array_attrs: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> zarr.Group:
     """Create (or re-create, dropping an interrupted run's leftovers) an incomplete trajectory group.
 
@@ -327,6 +332,7 @@ def begin_trajectory(
             ``stages`` defaults to [].
         arrays: name -> (shape, dtype) of the arrays to create (usually :func:`base_arrays`).
         chunk_frames: frames per chunk of per-frame images.
+        array_attrs: name -> attrs of those arrays that carry some (default: none do).
     Raises:
         ValueError: the group at ``key`` is complete (caller bug: check :func:`is_complete` first),
             or attrs lack a required key.
@@ -344,7 +350,7 @@ def begin_trajectory(
     full.setdefault("stages", [])
     group = parent.create_group(name, overwrite=True, attributes=full)
     for array_name, (shape, dtype) in arrays.items():
-        _create_array(group, array_name, shape, dtype, chunk_frames)
+        _create_array(group, array_name, shape, dtype, chunk_frames, (array_attrs or {}).get(array_name))
     return group
 
 
@@ -377,6 +383,13 @@ def add_array(group: zarr.Group, name: str, shape: tuple[int, ...], dtype: Any,
 def mark_array_complete(array: zarr.Array) -> None:
     """Declare an added array fully written (its last write)."""
     array.update_attributes({"complete": True})
+
+
+def arrays(group: zarr.Group) -> list[tuple[str, zarr.Array]]:
+    """Every array under a trajectory group as (name, array), nested ones as ``images/blur``,
+    sorted by name."""
+    found = [(name, node) for name, node in group.members(max_depth=None) if isinstance(node, zarr.Array)]
+    return sorted(found, key=lambda x: x[0])
 
 
 def is_array_complete(group: zarr.Group, name: str) -> bool:

@@ -1,4 +1,4 @@
-"""What the per-trajectory stages (convert, upsample, augment) share: running their tasks and
+"""What the per-trajectory stages (convert, upsample, augment, export, import) share: running their tasks and
 reporting the outcome.
 
 A stage builds one picklable task record per trajectory and a module-level task function that
@@ -113,9 +113,10 @@ def finished_frames(root, key: str, stage: str, config: dict, where: str, done: 
 
 
 def run_stage(fn: Callable[..., Outcome], tasks: Sequence[Any], totals: Sequence[int], *, stage: str,
-              done: str, store_url: str, workers: int = 1, scheduler: str | None = None,
+              done: str, store_url: str | None, workers: int = 1, scheduler: str | None = None,
               show_progress: bool = True) -> StageReport:
-    """Run ``fn`` over ``tasks`` under a progress bar, then consolidate the store at ``store_url``.
+    """Run ``fn`` over ``tasks`` under a progress bar, then consolidate the store at ``store_url``
+    (None: the stage writes no store, e.g. export).
 
     Args:
         fn: module-level task function ``fn(task, progress=...) -> Outcome`` (see
@@ -125,7 +126,7 @@ def run_stage(fn: Callable[..., Outcome], tasks: Sequence[Any], totals: Sequence
         stage: the stage's name (the bar's label).
         done: the status of a task that did its work. On the serial path such a task advanced the
             bar frame by frame itself; every other finished task advances it by its total.
-        store_url: the store written to (its consolidated metadata is rewritten at the end).
+        store_url: the store written to (its consolidated metadata is rewritten at the end), or None.
         workers, scheduler: as for :func:`vo_data.parallel.run_tasks`.
         show_progress: show the bar (on a terminal only).
     """
@@ -141,5 +142,6 @@ def run_stage(fn: Callable[..., Outcome], tasks: Sequence[Any], totals: Sequence
 
         outcomes = run_tasks(fn, tasks, workers=workers, scheduler=scheduler, on_done=on_done,
                              progress=lambda n: bar.advance(bar_id, n))
-    store.consolidate(store_url)
+    if store_url is not None:
+        store.consolidate(store_url)
     return StageReport(done, list(outcomes))
