@@ -323,3 +323,17 @@ def test_sigkill_leaves_no_file_and_rerun_cleans_up(fixture_store, tmp_path):
     assert not list(tmp_path.glob(".k.h5.*.tmp"))
     for key in store.list_trajectories(store.open_store(fixture_store)):
         assert_same_arrays(zarr_arrays(fixture_store, key), h5_arrays(out, key))
+
+
+@pytest.mark.parametrize("chunk_frames, compression", [(3, "auto"), (64, "shuffle+gzip-4"), (2, "none")])
+def test_partial_last_chunk_and_thread_count_do_not_change_bytes(chunk_frames, compression, fixture_store,
+                                                                 tmp_path):
+    key = "Fixture/Data_easy/P000"  # T = 40: chunks of 3 leave a last chunk of 1; 64 > T gives one chunk
+    cfg = ExportConfig(compression=compression, chunk_frames=chunk_frames)
+    one, two = tmp_path / "one.h5", tmp_path / "two.h5"
+    export(fixture_store, one, cfg, trajectories=[key], threads=1, show_progress=False)
+    export(fixture_store, two, cfg, trajectories=[key], threads=2, show_progress=False)
+    assert one.read_bytes() == two.read_bytes()
+    assert_same_arrays(zarr_arrays(fixture_store, key), h5_arrays(one, key))
+    with h5py.File(one, "r") as f:
+        assert f[key]["rgb"].chunks[0] == min(chunk_frames, 40)

@@ -226,6 +226,8 @@ def export(
                                      "datasets (1: a reader decodes only the frames it reads)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing OUT that is not "
                                    "this same export (default: refuse; the same export is skipped)."),
+    threads: int = typer.Option(0, "--threads", help="Compression threads (0: one per core). The "
+                                "file's bytes do not depend on it."),
 ) -> None:
     """Write trajectories of STORE to one HDF5 file whose groups mirror the store (h5py, gzip/lzf).
 
@@ -235,10 +237,34 @@ def export(
 
     names = tuple(a.strip() for spec in (arrays or []) for a in spec.split(",") if a.strip())
     cfg = ExportConfig(arrays=names, compression=compression, chunk_frames=chunk_frames)
-    report = run_export(store, out, cfg, trajectories=trajectory or None, overwrite=overwrite)
+    report = run_export(store, out, cfg, trajectories=trajectory or None, overwrite=overwrite,
+                        threads=threads)
     report.print_summary(out)
     if report.failures:
         raise typer.Exit(UserError.exit_code)
+
+
+@app.command()
+def preview(
+    store: str = typer.Argument(..., help="A vo-adapt Zarr store (path or URL), any kind: converted, "
+                                "upsampled, augmented, imported."),
+    trajectory: str = typer.Option(None, "--trajectory", help="Trajectory key env/difficulty/name "
+                                   "(default: the first complete one)."),
+    frames: str = typer.Option(None, "--frames", help="Frame indices, comma-separated (negative: from "
+                               "the end), e.g. 0,10,20. Default: 4 evenly spaced frames."),
+    out: str = typer.Option("sheet.png", "--out", help="PNG file to write."),
+    panel_px: int = typer.Option(240, "--panel-px", help="Width of each panel in pixels."),
+) -> None:
+    """Draw a contact sheet: per frame RGB, depth, flow, flow mask, valid and every regime stream.
+
+    Depth has a metre scale, flow the HSV colour wheel as legend, mask codes a legend; each row is
+    labelled with frame index, time stamp and source or re-rendered (docs/preview.md).
+    """
+    from vo_data.preview import preview as draw
+
+    sheet = draw(store, trajectory, out, frames=frames, panel_px=panel_px)
+    print(f"{sheet.path}: {sheet.width}x{sheet.height} px, frames {sheet.frames}, columns "
+          f"{', '.join(sheet.columns)}")
 
 
 def main() -> None:

@@ -75,6 +75,28 @@ class Filter:
         return kw
 
 
+def can_encode(flt: Filter) -> bool:
+    """Whether :func:`encode_chunk` can produce this filter's chunks (gzip, shuffle, none; lzf has
+    no encoder outside HDF5's own pipeline)."""
+    return flt.compression in (None, "gzip")
+
+
+def encode_chunk(chunk: np.ndarray, flt: Filter) -> bytes:
+    """The stored bytes of one whole chunk as HDF5's filter pipeline would write them (byte
+    shuffle, then zlib deflate), for ``h5py``'s ``write_direct_chunk``.
+
+    Done here rather than by HDF5 so chunks can be compressed on several threads (zlib releases
+    the GIL; HDF5's pipeline runs on one). Readers decode them with the standard filters.
+    """
+    import zlib
+
+    raw = np.ascontiguousarray(chunk)
+    data = raw.view(np.uint8).reshape(-1, raw.dtype.itemsize).T.tobytes() if flt.shuffle else raw.tobytes()
+    if flt.compression == "gzip":
+        return zlib.compress(data, flt.level if flt.level is not None else 4)
+    return data
+
+
 def parse_filter(spec: str) -> Filter:
     """A :class:`Filter` from its spec (``gzip-1`` .. ``gzip-9``, ``lzf``, ``none``, each maybe
     prefixed ``shuffle+``).

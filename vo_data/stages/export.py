@@ -76,6 +76,7 @@ class ExportTask:
     h5_path: str
     names: tuple[str, ...]
     config: ExportConfig
+    threads: int = 1
 
 
 def select_arrays(group, wanted: tuple[str, ...], where: str) -> list[str]:
@@ -122,15 +123,67 @@ def _write_group(f, group, task: ExportTask, progress: Callable[[int], None] | N
         for s, e in store.iter_chunk_ranges(src[n].shape[0], int(src[n].chunks[0])):
             dst[n][s:e] = src[n][s:e]
     t = int(group["stamp_s"].shape[0])
-    step = int(src["rgb"].chunks[0]) if "rgb" in src else max([int(src[n].chunks[0]) for n in images] or [t])
-    for s, e in store.iter_chunk_ranges(t, max(step, 1)):
-        for n in images:  # one block of each array in memory; flow arrays end one frame early
-            stop = min(e, src[n].shape[0])
-            if stop > s:
-                dst[n][s:stop] = np.asarray(src[n][s:stop])
-        if progress is not None:
-            progress(e - s)
+    _write_images(src, dst, images, t, cfg, task.threads, progress)
     return t
+
+
+def _block_frames(src: dict, images: list[str], t: int, chunk_frames: int) -> int:
+    """Frames per streamed block: the store's chunk length (rgb's, else the longest), rounded up to
+    whole HDF5 chunks."""
+    zc = int(src["rgb"].chunks[0]) if "rgb" in src else max([int(src[n].chunks[0]) for n in images] or [t])
+    return max(1, -(-zc // chunk_frames) * chunk_frames)
+
+
+def _write_images(src: dict, dst: dict, images: list[str], t: int, cfg: ExportConfig, threads: int,
+                  progress: Callable[[int], None] | None) -> None:
+    """Stream the image arrays block by block. Chunks of filters :func:`hdf5.encode_chunk` knows
+    are compressed on ``threads`` threads while the next block is read, and written in order with
+    ``write_direct_chunk`` (each chunk on its own: the bytes do not depend on the thread count);
+    others (lzf) go through h5py's pipeline. Memory: two blocks of each array."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    c = cfg.chunk_frames
+    step = _block_frames(src, images, t, c)
+    filters = {n: hdf5.filter_for(n, src[n].dtype, cfg.filter_override) for n in images}
+
+    def read(s: int, e: int) -> dict[str, np.ndarray]:
+        return {n: np.asarray(src[n][s:min(e, src[n].shape[0])]) for n in images if src[n].shape[0] > s}
+
+    def submit(pool, s: int, block: dict[str, np.ndarray]) -> list:
+        jobs = []
+        for n, data in block.items():
+            if not hdf5.can_encode(filters[n]):
+                jobs.append((n, s, None, data))
+                continue
+            cn = int(dst[n].chunks[0])  # c, or T when shorter
+            for j in range(0, len(data), cn):
+                chunk = data[j:j + cn]
+                if len(chunk) < cn:  # the last chunk is stored whole: pad it (readers ignore the rest)
+                    chunk = np.concatenate([chunk, np.zeros((cn - len(chunk),) + chunk.shape[1:], chunk.dtype)])
+                jobs.append((n, s + j, pool.submit(hdf5.encode_chunk, chunk, filters[n]), None))
+        return jobs
+
+    def write(jobs: list) -> None:
+        for n, start, fut, data in jobs:
+            if fut is None:
+                dst[n][start:start + len(data)] = data
+            else:
+                dst[n].id.write_direct_chunk((start,) + (0,) * (dst[n].ndim - 1), fut.result())
+
+    ranges = list(store.iter_chunk_ranges(t, step))
+    with ThreadPoolExecutor(max_workers=max(1, threads), thread_name_prefix="export-encode") as pool:
+        pending: tuple[list, int] | None = None
+        for s, e in ranges:
+            jobs = submit(pool, s, read(s, e))  # compressing while the previous block is written
+            if pending is not None:
+                write(pending[0])
+                if progress is not None:
+                    progress(pending[1])
+            pending = (jobs, e - s)
+        if pending is not None:
+            write(pending[0])
+            if progress is not None:
+                progress(pending[1])
 
 
 def export_trajectory(task: ExportTask, progress: Callable[[int], None] | None = None) -> Outcome:
@@ -183,13 +236,15 @@ def _remove_stale_temporaries(out: Path) -> None:
 
 
 def export(store_url: str | Path, out_path: str | Path, config: ExportConfig = ExportConfig(), *,
-           trajectories: list[str] | None = None, overwrite: bool = False,
+           trajectories: list[str] | None = None, overwrite: bool = False, threads: int = 0,
            show_progress: bool = True) -> StageReport:
     """Export complete trajectories of the store at ``store_url`` to the HDF5 file ``out_path``.
 
     Args:
         trajectories: keys to export (default: every complete trajectory).
         overwrite: replace an existing OUT that is not this very export.
+        threads: compression threads (0: one per core this process may use). The file's bytes do
+            not depend on it.
     Returns the per-trajectory outcomes (all ``skipped`` when OUT already holds this export).
     Raises:
         UserError: not a store, no (or an incomplete, or a missing) trajectory, a requested array
@@ -197,6 +252,9 @@ def export(store_url: str | Path, out_path: str | Path, config: ExportConfig = E
     """
     import h5py
 
+    if threads < 0:
+        raise UserError(f"--threads {threads}: expected 0 (one per core) or more")
+    threads = threads or len(os.sched_getaffinity(0))
     url = resolve_url(str(store_url), 1, None)
     out = Path(out_path)
     root = store.open_store(url)
@@ -235,7 +293,7 @@ def export(store_url: str | Path, out_path: str | Path, config: ExportConfig = E
             f.attrs.update(hdf5.encode_attrs(root_attrs))
             f.attrs.update({"format": store.STORE_FORMAT, "schema_version": store.SCHEMA_VERSION,
                             "producer": store.PRODUCER, hdf5.EXPORT_ATTR: json.dumps(record)})
-        tasks = [ExportTask(k, url, str(tmp), tuple(names[k]), config) for k in keys]
+        tasks = [ExportTask(k, url, str(tmp), tuple(names[k]), config, threads) for k in keys]
         report = run_stage(export_trajectory, tasks, [frames[k] for k in keys], stage=STAGE, done=DONE,
                            store_url=None, show_progress=show_progress)
         if report.failures:
