@@ -53,11 +53,11 @@ def flow_to_rgb(flow_px: np.ndarray, max_px: float) -> np.ndarray:
     u = np.ascontiguousarray(flow_px[..., 0], dtype=np.float32)
     v = np.ascontiguousarray(flow_px[..., 1], dtype=np.float32)
     mag, ang = cv2.cartToPolar(u, v, angleInDegrees=True)
-    hsv = np.empty(flow_px.shape[:2] + (3,), np.uint8)
-    hsv[..., 0] = np.round(ang / 2.0).astype(np.int32) % 180  # OpenCV hue is degrees / 2
-    hsv[..., 1] = 255
-    hsv[..., 2] = np.round(np.clip(mag / max(float(max_px), 1e-12), 0.0, 1.0) * 255).astype(np.uint8)
-    return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
+    hsv = np.empty(flow_px.shape[:2] + (3,), np.float32)  # float HSV: hue in degrees, no 2-degree steps
+    hsv[..., 0] = ang
+    hsv[..., 1] = 1.0
+    hsv[..., 2] = np.clip(mag / max(float(max_px), 1e-12), 0.0, 1.0)
+    return np.round(cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB) * 255).astype(np.uint8)
 
 
 def flow_wheel(size: int, max_px: float) -> np.ndarray:
