@@ -248,7 +248,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3, help="runs per command (the fastest counts)")
     ap.add_argument("--codecs", action="store_true", help="also measure every candidate filter per array")
     ap.add_argument("--mem-size", type=int, default=160, help="image size of the memory runs, px")
-    ap.add_argument("--mem-frames", type=int, nargs="+", default=[50, 200], help="frames of the memory runs")
+    ap.add_argument("--mem-frames", type=int, nargs="+", default=[100, 400], help="frames of the memory runs")
     ap.add_argument("--data", type=Path, default=REPO / "data" / "bench", help="where fixture data is cached")
     ap.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     args = ap.parse_args()
