@@ -14,13 +14,13 @@ layout computed here in pixels, so every panel's place in the PNG is known (:cla
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from vo_data import store
+from vo_data.atomic import atomic_path
 from vo_data.errors import UserError
 from vo_data.geometry import (FLOW_CROSS_OCCLUDED, FLOW_OCCLUDED, FLOW_OUT_OF_VIEW, FLOW_OVER_THRESHOLD,
                               FLOW_VALID)
@@ -171,8 +171,6 @@ def preview(url: str, key: str | None, out: str | Path, frames: str | None = Non
     out = Path(out)
     if out.suffix.lower() != ".png":
         raise UserError(f"{out}: expected a .png path for the contact sheet")
-    if not out.parent.is_dir():
-        raise UserError(f"{out.parent}: folder not found; expected an existing folder for {out.name}")
     if panel_px < 32:
         raise UserError(f"--panel-px {panel_px}: expected at least 32")
 
@@ -274,10 +272,6 @@ def preview(url: str, key: str | None, out: str | Path, frames: str | None = Non
     fig.legend(handles=handles, loc="upper left", fontsize=8, title="flow mask", title_fontsize=8,
                bbox_to_anchor=(6 / width, 1 - (ly - 10) / height), frameon=False)
 
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp.png")
-    try:
+    with atomic_path(out) as tmp:
         fig.savefig(tmp, dpi=DPI, facecolor="white")
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
     return sheet

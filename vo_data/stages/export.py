@@ -6,8 +6,8 @@ array, each chunked along time with whole frames per chunk and filtered as :data
 says. Arrays are streamed block by block (the store's chunk length), so memory holds one block of
 each array whatever T is.
 
-The file is written under a temporary name next to OUT (``.OUT.<pid>.tmp``) and renamed to OUT as
-the last step, so OUT exists only when whole, and two exports to the same OUT never mix (the last
+The file is written under a temporary name next to OUT (:func:`vo_data.atomic.atomic_path`) and
+renamed to OUT as the last step, so OUT exists only when whole, and two exports to the same OUT never mix (the last
 to finish wins, both whole). A rerun with the same store contents and options finds OUT's export
 record equal to what it would write and skips; anything else at OUT is refused unless
 ``overwrite``. An interrupted export starts again from scratch: HDF5 is not crash-safe (a file
@@ -26,6 +26,7 @@ from typing import Callable
 import numpy as np
 
 from vo_data import __version__, hdf5, store
+from vo_data.atomic import atomic_path
 from vo_data.config import check_range, config_to_dict
 from vo_data.errors import UserError
 from vo_data.stages.runner import (SKIPPED, Outcome, StageReport, complete_group, resolve_url,
@@ -228,9 +229,9 @@ def _pid_alive(pid: int) -> bool:
 
 def _remove_stale_temporaries(out: Path) -> None:
     """Delete temporary files an export killed before its rename left next to ``out``."""
-    prefix = f".{out.name}."
-    for p in out.parent.glob(f"{prefix}*.tmp"):
-        pid = p.name[len(prefix):-len(".tmp")]
+    prefix, suffix = f".{out.stem}.", f".tmp{out.suffix}"  # vo_data.atomic's temporary names
+    for p in out.parent.glob(f"{prefix}*{suffix}"):
+        pid = p.name[len(prefix):-len(suffix)]
         if pid.isdigit() and not _pid_alive(int(pid)):
             p.unlink(missing_ok=True)
 
@@ -250,8 +251,6 @@ def export(store_url: str | Path, out_path: str | Path, config: ExportConfig = E
         UserError: not a store, no (or an incomplete, or a missing) trajectory, a requested array
             missing, OUT unusable; all checked before anything is written.
     """
-    import h5py
-
     if threads < 0:
         raise UserError(f"--threads {threads}: expected 0 (one per core) or more")
     threads = threads or len(os.sched_getaffinity(0))
@@ -276,8 +275,6 @@ def export(store_url: str | Path, out_path: str | Path, config: ExportConfig = E
     frames = {k: int(g["stamp_s"].shape[0]) for k, g in groups.items()}
     if out.is_dir():
         raise UserError(f"{out}: is a folder; expected the path of an HDF5 file to write")
-    if not out.parent.is_dir():
-        raise UserError(f"{out.parent}: folder not found; expected an existing folder for {out.name}")
     if out.exists():
         if read_export_record(out) == record:
             return StageReport(DONE, [Outcome(k, SKIPPED, frames[k]) for k in keys])
@@ -285,8 +282,26 @@ def export(store_url: str | Path, out_path: str | Path, config: ExportConfig = E
             raise UserError(f"{out}: exists and is not this export (another store, other trajectories "
                             "or options, or not an export); expected a new path, or --overwrite to replace it")
     _remove_stale_temporaries(out)
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
     try:
+        report = _write_file(out, root, record, keys, names, frames, url, config, threads, show_progress)
+    except _Failed as failed:  # the temporary file is gone, OUT untouched
+        return failed.report
+    return report
+
+
+class _Failed(Exception):
+    """A trajectory failed: abandon the file (raised inside atomic_path, so nothing is renamed)."""
+
+    def __init__(self, report: StageReport) -> None:
+        super().__init__("export failed")
+        self.report = report
+
+
+def _write_file(out: Path, root, record: dict, keys: list[str], names: dict, frames: dict, url: str,
+                config: ExportConfig, threads: int, show_progress: bool) -> StageReport:
+    import h5py
+
+    with atomic_path(out) as tmp:
         with h5py.File(tmp, "w") as f:
             root_attrs = {k: v for k, v in root.attrs.asdict().items()
                           if k not in ("format", "schema_version", "producer")}
@@ -297,10 +312,6 @@ def export(store_url: str | Path, out_path: str | Path, config: ExportConfig = E
         report = run_stage(export_trajectory, tasks, [frames[k] for k in keys], stage=STAGE, done=DONE,
                            store_url=None, show_progress=show_progress)
         if report.failures:
-            tmp.unlink(missing_ok=True)
-        else:
-            os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
+            raise _Failed(report)
     return report
 

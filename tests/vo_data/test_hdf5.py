@@ -139,7 +139,7 @@ def test_rerun_skips_other_options_refused_overwrite_replaces(fixture_store, tmp
     assert code == 0, err
     with h5py.File(h5, "r") as f:
         assert f["Fixture/Data_easy/P000/rgb"].compression_opts == 6
-    assert not list(tmp_path.glob(".*.tmp"))
+    assert not list(tmp_path.glob(".*.tmp*"))
 
 
 def test_export_bad_input(fixture_store, tmp_path, monkeypatch, capsys):
@@ -153,8 +153,8 @@ def test_export_bad_input(fixture_store, tmp_path, monkeypatch, capsys):
         assert not (tmp_path / "x.h5").exists()
     code, _, err = run_vo_data(monkeypatch, capsys, "export", tmp_path / "none.zarr", tmp_path / "x.h5")
     assert code == 2 and "store not found" in err
-    code, _, err = run_vo_data(monkeypatch, capsys, "export", fixture_store, tmp_path / "no" / "x.h5")
-    assert code == 2 and "folder not found" in err
+    code, _, err = run_vo_data(monkeypatch, capsys, "export", fixture_store, tmp_path)
+    assert code == 2 and "is a folder" in err
 
 
 def write_plain_h5(path: Path, t: int = 6, size: int = 16, **damage) -> dict[str, np.ndarray]:
@@ -312,15 +312,15 @@ def test_sigkill_leaves_no_file_and_rerun_cleans_up(fixture_store, tmp_path):
     out = tmp_path / "k.h5"
     proc = subprocess.Popen([VO_DATA, "export", fixture_store, str(out), "--compression", "gzip-9"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    killed = sigkill_when(proc, lambda: bool(list(tmp_path.glob(".k.h5.*.tmp"))))
+    killed = sigkill_when(proc, lambda: bool(list(tmp_path.glob(".k.*.tmp.h5"))))
     if killed:
-        assert not out.exists() and list(tmp_path.glob(".k.h5.*.tmp"))  # only the temporary file
+        assert not out.exists() and list(tmp_path.glob(".k.*.tmp.h5"))  # only the temporary file
     else:
         assert out.exists()  # it finished first: then it is whole
     res = subprocess.run([VO_DATA, "export", fixture_store, str(out), "--compression", "gzip-9"],
                          capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
-    assert not list(tmp_path.glob(".k.h5.*.tmp"))
+    assert not list(tmp_path.glob(".k.*.tmp.h5"))
     for key in store.list_trajectories(store.open_store(fixture_store)):
         assert_same_arrays(zarr_arrays(fixture_store, key), h5_arrays(out, key))
 
