@@ -220,7 +220,7 @@ def export(
                                      "(rgb, depth_m, images, images/blur, ...); repeatable or "
                                      "comma-separated. Default: every complete array."),
     compression: str = typer.Option("auto", "--compression", help="HDF5 filter: auto (measured "
-                                    "per array, docs/export.md), none, lzf or gzip-0..9, each "
+                                    "per array, docs/hdf5.md), none, lzf or gzip-0..9, each "
                                     "optionally prefixed shuffle+."),
     chunk_frames: int = typer.Option(1, "--chunk-frames", help="Frames per HDF5 chunk of the image "
                                      "datasets (1: a reader decodes only the frames it reads)."),
@@ -231,7 +231,7 @@ def export(
 ) -> None:
     """Write trajectories of STORE to one HDF5 file whose groups mirror the store (h5py, gzip/lzf).
 
-    Read it back with `vo-data convert OUT STORE`; read it with plain h5py as in docs/export.md.
+    Read it back with `vo-data convert OUT STORE`; read it with plain h5py as in docs/hdf5.md.
     """
     from vo_data.stages.export import ExportConfig, export as run_export
 

@@ -1,7 +1,7 @@
 """The HDF5 form of a store (`vo-data export` writes it, `vo-data convert FILE.h5` reads it back):
 layout, filters and attribute encoding. The one module in vo-adapt that knows HDF5's rules.
 
-Layout (mirrors :mod:`vo_data.store`; docs/export.md)::
+Layout (mirrors :mod:`vo_data.store`; docs/hdf5.md)::
 
     FILE.h5                     attrs: format "vo-adapt", schema_version, producer, plus the
                                 export record ``export`` (JSON: source store, config, manifest)
@@ -21,7 +21,7 @@ later stage, one without follows its group's.
 Datasets are chunked along time with whole frames per chunk (:func:`vo_data.store.time_chunk`:
 ``chunk_frames`` frames for images, long chunks for per-frame records) and compressed with filters
 that ship with every h5py build (gzip, lzf, shuffle), chosen per array by measurement
-(:data:`FILTERS`; docs/export.md, "Compression (measured)").
+(:data:`FILTERS`; docs/hdf5.md, "Compression (measured)").
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ COMPLETE = "complete"
 #: Root attr holding the export record.
 EXPORT_ATTR = "export"
 #: Default frames per chunk of image datasets: one frame, so a reader decodes exactly the frames
-#: it asks for (random access) under h5py's default 1 MiB chunk cache (docs/export.md).
+#: it asks for (random access) under h5py's default 1 MiB chunk cache (docs/hdf5.md).
 DEFAULT_CHUNK_FRAMES = 1
 
 
@@ -117,7 +117,7 @@ def parse_filter(spec: str) -> Filter:
                     "gzip-9, each optionally prefixed shuffle+ (e.g. shuffle+gzip-1)")
 
 
-# Filters per array, chosen by measurement on 640 px fixture trajectories (docs/export.md,
+# Filters per array, chosen by measurement on 640 px fixture trajectories (docs/hdf5.md,
 # "Compression (measured)"; `benchmarks/bench_export.py --codecs`). Keys are array names or the
 # first path element of nested arrays; others fall back by dtype kind.
 FILTERS: dict[str, Filter] = {
@@ -254,7 +254,7 @@ def open_file(path: str | Path):
         raise UserError(f"{path}: file not found; expected an HDF5 file written by `vo-data export`")
     if not h5py.is_hdf5(p):
         raise UserError(f"{path}: not an HDF5 file; expected one written by `vo-data export` "
-                        "(or in its layout, docs/export.md)")
+                        "(or in its layout, docs/hdf5.md)")
     try:
         return h5py.File(p, "r")
     except OSError as e:

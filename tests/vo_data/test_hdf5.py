@@ -337,3 +337,24 @@ def test_partial_last_chunk_and_thread_count_do_not_change_bytes(chunk_frames, c
     assert_same_arrays(zarr_arrays(fixture_store, key), h5_arrays(one, key))
     with h5py.File(one, "r") as f:
         assert f[key]["rgb"].chunks[0] == min(chunk_frames, 40)
+
+
+def test_docs_recipes_run(fixture_store, tmp_path, monkeypatch):
+    """The plain-h5py and plain-zarr reading recipes of docs/hdf5.md run as written."""
+    import re
+    import shutil
+
+    text = (Path(__file__).resolve().parents[2] / "docs" / "hdf5.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
+    assert len(blocks) == 2 and "h5py" in blocks[0] and "zarr" in blocks[1]
+    assert all(len(b.strip().splitlines()) <= 5 for b in blocks)
+    shutil.copytree(fixture_store, tmp_path / "store.zarr")
+    export(fixture_store, tmp_path / "out.h5", show_progress=False)
+    monkeypatch.chdir(tmp_path)
+    grp = zarr.open_group(fixture_store, mode="r")["Fixture/Data_easy/P000"]
+    for block in blocks:
+        env: dict = {}
+        exec(compile(block, "docs/hdf5.md", "exec"), env)
+        np.testing.assert_array_equal(env["rgb"], grp["rgb"][10])
+        assert np.asarray(env["K"]).tolist() == grp.attrs["K"]
+    assert env["blur"].shape[0] == 8

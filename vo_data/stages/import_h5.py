@@ -1,7 +1,7 @@
 """Import: an HDF5 file in the layout of :mod:`vo_data.hdf5` -> a store (`vo-data convert FILE.h5 STORE`).
 
 Reads what `vo-data export` writes, and any file written by other code in that layout (plain h5py
-will do: docs/export.md). Per trajectory group (one task, through the shared runner, in parallel
+will do: docs/hdf5.md). Per trajectory group (one task, through the shared runner, in parallel
 over trajectories like convert):
 
 1. Check the layout before writing anything: the trajectory attrs of the store contract, every
@@ -98,7 +98,7 @@ def check_layout(src, attrs: dict[str, Any], where: str) -> tuple[int, int, int,
     missing = [a for a in store.TRAJECTORY_ATTRS if a not in attrs]
     if missing:
         raise UserError(f"{where}: attrs lack {missing}; expected the trajectory attrs "
-                        f"{list(store.TRAJECTORY_ATTRS)} (docs/export.md)")
+                        f"{list(store.TRAJECTORY_ATTRS)} (docs/hdf5.md)")
     h, w = attrs["height"], attrs["width"]
     if not (isinstance(h, int) and isinstance(w, int) and h > 0 and w > 0):
         raise UserError(f"{where}: width/height attrs are {w!r}/{h!r}; expected positive integers")
@@ -215,7 +215,7 @@ def _check_root(f, path: str) -> None:
     fmt = hdf5.decode_attrs({k: f.attrs[k] for k in ("format", "schema_version") if k in f.attrs}, path)
     if "format" in fmt and fmt["format"] != store.STORE_FORMAT:
         raise UserError(f"{path}: format attr is {fmt['format']!r}; expected {store.STORE_FORMAT!r} "
-                        "(or none, for a file written by other code in the layout of docs/export.md)")
+                        "(or none, for a file written by other code in the layout of docs/hdf5.md)")
     if "schema_version" in fmt and fmt["schema_version"] != store.SCHEMA_VERSION:
         raise UserError(f"{path}: schema_version {fmt['schema_version']!r}; expected "
                         f"{store.SCHEMA_VERSION} ({store.PRODUCER})")
@@ -238,7 +238,7 @@ def import_h5(h5_path: str | Path, store_url: str | Path, config: ImportConfig =
         keys = hdf5.trajectory_keys(f)
         if not keys:
             raise UserError(f"{path}: no <env>/<difficulty>/<traj> group; expected trajectory groups "
-                            "as `vo-data export` writes them (docs/export.md)")
+                            "as `vo-data export` writes them (docs/hdf5.md)")
         totals = []
         for k in keys:
             st = f[k].get("stamp_s")
