@@ -182,3 +182,35 @@ def test_same_seed_same_trajectory_of_rewards(fixture_store, encoder_dir):
         rng = np.random.default_rng(1)
         return [env.step(rng.uniform(-1, 0, 3).astype(np.float32))[1] for _ in range(30)]
     assert run(3) == run(3)
+
+
+def test_registered_env_passes_the_checker_and_steps_like_the_class(fixture_store, encoder_dir):
+    import gymnasium as gym
+    from gymnasium.utils.env_checker import check_env
+
+    import vo_rl  # noqa: F401  (registers the id)
+    from vo_rl.rl.registration import ENV_ID
+
+    assert ENV_ID in gym.registry
+    env = gym.make(ENV_ID, stores=[fixture_store], encoder_dir=encoder_dir, config={"updates_per_step": 2})
+    assert env.unwrapped.cfg.updates_per_step == 2
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*infinity.*")
+        warnings.filterwarnings("ignore", message=".*render.*")
+        check_env(env.unwrapped, skip_render_check=True)
+    direct, _ = _env(fixture_store, encoder_dir, EnvConfig(updates_per_step=2), seed=3)
+    made = gym.make(ENV_ID, stores=fixture_store, encoder_dir=encoder_dir, config={"updates_per_step": 2},
+                    seed=3)
+    for e in (direct, made):
+        e.reset(seed=3)
+    actions = np.random.default_rng(0).uniform(-1, 1, (5, 3)).astype(np.float32)
+    for a in actions:  # same stream, same rewards: the id builds the same env
+        r1 = direct.step(a)[1]
+        r2 = made.step(a)[1]
+        assert r1 == r2
+    from vo_data.errors import UserError
+
+    with pytest.raises(UserError, match="no encoder_dir"):
+        gym.make(ENV_ID, stores=[fixture_store])
+    with pytest.raises(UserError, match="updates_per_step"):
+        gym.make(ENV_ID, stores=[fixture_store], encoder_dir=encoder_dir, config={"updates_per_step": 0})
