@@ -39,6 +39,9 @@ def track(
     frames: int = typer.Option(None, "--frames", min=1, help="Only the first N frames (default: all)."),
     json_out: str = typer.Option(None, "--json", help="Write JSON Lines, one record per frontend update."),
     plot_out: str = typer.Option(None, "--plot", help="Write a PNG of features, EPE and runtime over time."),
+    video_out: str = typer.Option(None, "--video", help="Write a track-overlay video (.mp4, .avi, .mkv "
+                                  "or .webm): every update on its frame, tracks kept / rejected / new, "
+                                  "the grid, parameters, EPE and runtime vs budget; real-time rate."),
 ) -> None:
     """Run the frontend over one trajectory at fixed parameters and print the paper's Table IV columns."""
     from dataclasses import replace
@@ -64,13 +67,18 @@ def track(
     mcfg = (load_yaml_config(RuntimeModelConfig, runtime_model, "runtime_model")
             if runtime_model is not None else RuntimeModelConfig())
     err = Console(stderr=True)
+    if video_out is not None:
+        from vo_rl.evaluation.video import fourcc_for
+
+        fourcc_for(video_out)  # a bad suffix fails before any tracking
     res = run_track(store, trajectory, Regime(regime), params, fcfg, rcfg, mcfg, max_frames=frames,
-                    json_out=json_out, plot_out=plot_out, notice=lambda m: err.print(m, style="yellow"))
+                    json_out=json_out, plot_out=plot_out, video_out=video_out,
+                    notice=lambda m: err.print(m, style="yellow"))
     title = (f"{trajectory} [{res.source}] {res.rate_hz:g} Hz, s = {s:g}: FAST {params.fast_threshold}, "
              f"patch {params.patch_size} px, RANSAC {params.ransac_px:g} px")
     Console().print(summary_table(res.summary, title))
     sys.stdout.flush()
-    for path, what in ((json_out, "records"), (plot_out, "figure")):
+    for path, what in ((json_out, "records"), (plot_out, "figure"), (video_out, "video")):
         if path is not None:
             err.print(f"{what}: {path}")
 

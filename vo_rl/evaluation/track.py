@@ -53,16 +53,20 @@ def warm_up(frontend: Any, gray: np.ndarray, params: Any) -> None:
 
 def track_frames(frontend: Any, frames: Iterable[Frame], params: Any, reward_cfg: RewardConfig,
                  runtime_cfg: RuntimeModelConfig,
-                 params_at: Callable[[int], Any] | None = None) -> Iterator[tuple[dict, Any]]:
+                 params_at: Callable[[int], Any] | None = None,
+                 observe: Callable[[Frame, dict, Any], None] | None = None) -> Iterator[tuple[dict, Any]]:
     """Run ``frontend`` (already reset) over ``frames``; yield (record, UpdateResult) per frame.
 
-    ``params_at(frame_index)``, when given, chooses the parameters per frame instead of ``params``.
+    ``params_at(frame_index)``, when given, chooses the parameters per frame instead of ``params``;
+    ``observe(frame, record, update)``, when given, sees each update (the overlay video).
     """
     for f in frames:
         p = params_at(f.index) if params_at is not None else params
         upd = frontend.update(f.gray, p)
-        yield frame_record(f.index, upd, p, f.flow_px, f.flow_mask, f.gray.shape, reward_cfg,
-                           runtime_cfg), upd
+        rec = frame_record(f.index, upd, p, f.flow_px, f.flow_mask, f.gray.shape, reward_cfg, runtime_cfg)
+        if observe is not None:
+            observe(f, rec, upd)
+        yield rec, upd
 
 
 # ----------------------------------------------------------------------------- store reading
@@ -128,8 +132,8 @@ def run_track(store: str, trajectory: str, regime: Regime, params: Any, frontend
               reward_cfg: RewardConfig = RewardConfig(),
               runtime_cfg: RuntimeModelConfig = RuntimeModelConfig(), *,
               max_frames: int | None = None, json_out: str | Path | None = None,
-              plot_out: str | Path | None = None, notice: Callable[[str], None] = print,
-              progress: bool = True) -> TrackResult:
+              plot_out: str | Path | None = None, video_out: str | Path | None = None,
+              notice: Callable[[str], None] = print, progress: bool = True) -> TrackResult:
     """Run the frontend over one trajectory at fixed parameters; write records and a figure.
 
     Args:
@@ -142,6 +146,8 @@ def run_track(store: str, trajectory: str, regime: Regime, params: Any, frontend
         max_frames: only the first N frames.
         json_out: JSON Lines path, one record per update (written whole, then renamed).
         plot_out: PNG path for :func:`plot_track`.
+        video_out: track-overlay video path (:mod:`vo_rl.evaluation.video`), one frame per update
+            at the store's rate.
         notice: where notices go (the fallback to ``rgb``).
         progress: show a rich progress bar.
     """
@@ -157,27 +163,46 @@ def run_track(store: str, trajectory: str, regime: Regime, params: Any, frontend
     rate_hz = float(group.attrs["rate_hz"])
     n = int(group[source].shape[0]) if max_frames is None else min(int(max_frames),
                                                                     int(group[source].shape[0]))
+    budget_ms = reward_cfg.budget_ms / (reward_cfg.s * runtime_cfg.beta0)
+    video = None
+    if video_out is not None:
+        from vo_rl.evaluation.video import TrackVideo
+
+        video = TrackVideo(video_out, int(group.attrs["width"]), int(group.attrs["height"]), rate_hz,
+                           (frontend_cfg.grid_x, frontend_cfg.grid_y), budget_ms,
+                           title=f"{trajectory} [{source}]")
     frontend = KLTFrontend(frontend_cfg, intrinsics(group))
     if n > 0:
         warm_up(frontend, next(iter_frames(group, source, 0, 1, prefetch=False)).gray, params)
     extra = {"trajectory": trajectory, "regime": regime.value, "image_source": source,
              "rate_hz": rate_hz, "s": reward_cfg.s}
     records: list[dict[str, Any]] = []
-    it = track_frames(frontend, iter_frames(group, source, 0, n), params, reward_cfg, runtime_cfg)
-    if progress:
-        with progress_bar(f"track {trajectory} [{source}]", unit="frames") as bar:
-            task = bar.add_task(f"track {trajectory} [{source}]", total=n)
-            for rec, _ in it:
-                records.append({**rec, **extra})
-                bar.advance(task)
-    else:
-        records = [{**rec, **extra} for rec, _ in it]
+    stamps = np.asarray(group["stamp_s"][:n], np.float64) if video is not None else None
+    observe = (None if video is None else
+               lambda f, rec, upd: video.add(f.gray, upd, rec, regime.value, float(stamps[f.index])))
+    it = track_frames(frontend, iter_frames(group, source, 0, n), params, reward_cfg, runtime_cfg,
+                      observe=observe)
+    try:
+        if progress:
+            with progress_bar(f"track {trajectory} [{source}]", unit="frames") as bar:
+                task = bar.add_task(f"track {trajectory} [{source}]", total=n)
+                for rec, _ in it:
+                    records.append({**rec, **extra})
+                    bar.advance(task)
+        else:
+            records = [{**rec, **extra} for rec, _ in it]
+    except BaseException:
+        if video is not None:
+            video.abort()
+        raise
+    if video is not None:
+        video.close()
     summary = summarize(records)
     if json_out is not None:
         write_jsonl(json_out, records)
     if plot_out is not None:
         plot_track(records, plot_out, title=f"{trajectory} [{source}] {rate_hz:g} Hz",
-                   budget_ms=reward_cfg.budget_ms / (reward_cfg.s * runtime_cfg.beta0))
+                   budget_ms=budget_ms)
     return TrackResult(records=records, summary=summary, source=source, rate_hz=rate_hz)
 
 

@@ -58,6 +58,8 @@ UpdateResult (one per update; N = live tracks after the update, in id order of b
   (a point failing several counts under the first of KLT, RANSAC, border).
 * ``klt_levels``: coarsest pyramid level used by KLT (-1 if KLT did not run).
 * ``detected_on_current``: True for a step-3 update.
+* ``rejected_pts`` (M, 2) float32: KLT's new positions of the points RANSAC rejected (what a
+  track-overlay video draws); empty when RANSAC did not run.
 * ``timings_s``: wall seconds per section: ``equalise``, ``pyramid``, ``detect``, ``klt``,
   ``ransac`` (0.0 when a section did not run) and ``total`` (the whole call).
 * ``params``: the FrontendParams applied.
@@ -103,6 +105,7 @@ class UpdateResult:
     timings_s: dict[str, float] = field(repr=False)
     params: FrontendParams
     frame_index: int
+    rejected_pts: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32), repr=False)
 
 
 class KLTFrontend:
@@ -183,6 +186,7 @@ class KLTFrontend:
         n_klt = n_ransac = N_ransac = 0
         lost_klt = lost_ransac = lost_border = 0
         klt_levels = -1
+        rejected = np.zeros((0, 2), np.float32)
         if self.n_live == 0:
             t = time.perf_counter()
             keep, new_pts = self._detector.top_up(eq, self._pts, params.fast_threshold)
@@ -232,6 +236,7 @@ class KLTFrontend:
             lost_klt = int((~status).sum())
             lost_ransac = int((status & ~inlier).sum())
             lost_border = int((status & inlier & ~inside).sum())
+            rejected = p1[status & ~inlier].astype(np.float32)
             ids, pts, birth, prev_pts = ids0[alive], p1[alive], birth0[alive], p0[alive]
             n_tracked = int(ids.shape[0])
             on_current = False
@@ -246,7 +251,7 @@ class KLTFrontend:
             n_detected=n_detected, n_klt=n_klt, n_ransac=n_ransac, N_ransac=N_ransac,
             n_lost_klt=lost_klt, n_lost_ransac=lost_ransac, n_lost_border=lost_border,
             klt_levels=klt_levels, detected_on_current=on_current, timings_s=times,
-            params=params, frame_index=self._frame)
+            params=params, frame_index=self._frame, rejected_pts=rejected)
 
     def _normalise(self, pts: np.ndarray) -> np.ndarray:
         """(N, 2) px -> normalised image coordinates, float32 (what OpenCV RANSAC uses)."""
