@@ -31,8 +31,9 @@ def track(
                                     help="RANSAC threshold in px, >= 0 (default: 2.0, or the preset's)."),
     s: float = typer.Option(1.0, "--s", help="Constraint multiplier of the budget (paper: 1 or 3)."),
     preset: str = typer.Option(None, "--preset",
-                               help="Frontend preset YAML (e.g. configs/frontend/euroc.yaml): fixed "
-                                    "settings and default parameters (default: OpenVINS defaults)."),
+                               help="Frontend preset: a name (euroc, tum_vi, uzhfpv_indoor, ...) or a "
+                                    "YAML path (e.g. configs/frontend/euroc.yaml): fixed settings and "
+                                    "default parameters (default: OpenVINS defaults)."),
     runtime_model: str = typer.Option(None, "--runtime-model",
                                       help="Runtime-model YAML with a runtime_model: section (e.g. from "
                                            "`vo-rl calibrate-runtime`) (default: the paper's Table II)."),
@@ -57,14 +58,19 @@ def track(
 
     check_choice("--regime", regime, [r.value for r in Regime])
     if preset is not None:
-        fcfg, params = load_frontend_preset(preset)
+        from vo_rl.configs import resolve_preset
+
+        fcfg, params = load_frontend_preset(resolve_preset(preset))
     else:
         fcfg, params = FrontendConfig(), FrontendParams()
     given = {k: v for k, v in (("fast_threshold", fast_threshold), ("patch_size", patch_size),
                                ("ransac_px", ransac_px)) if v is not None}
     params = replace(params, **given)
     rcfg = RewardConfig(s=s)
-    mcfg = (load_yaml_config(RuntimeModelConfig, runtime_model, "runtime_model")
+    from vo_rl.configs import resolve_config
+
+    mcfg = (load_yaml_config(RuntimeModelConfig, resolve_config(runtime_model, "runtime_model.yaml"),
+                             "runtime_model")
             if runtime_model is not None else RuntimeModelConfig())
     err = Console(stderr=True)
     if video_out is not None:
@@ -95,7 +101,8 @@ def calibrate_runtime(
     beta0: float = typer.Option(10.0, "--beta0",
                                 help="Slowdown from this machine to the target hardware, saved "
                                      "with the fit (the paper's 10 is Ryzen 9 9950X3D -> Jetson TX2)."),
-    preset: str = typer.Option(None, "--preset", help="Frontend preset YAML (default: OpenVINS defaults)."),
+    preset: str = typer.Option(None, "--preset", help="Frontend preset: a name (euroc, ...) or a YAML "
+                               "path (default: OpenVINS defaults)."),
     clock: str = typer.Option("cpu", "--clock",
                               help="Time to fit: cpu (process CPU time of each update, robust on a "
                                    "busy machine) or wall (the frontend's measured wall time)."),
@@ -108,7 +115,9 @@ def calibrate_runtime(
     from vo_rl.evaluation.calibrate import calibrate_runtime as run
     from vo_rl.frontend.config import FrontendConfig, load_frontend_preset
 
-    fcfg = load_frontend_preset(preset)[0] if preset is not None else FrontendConfig()
+    from vo_rl.configs import resolve_preset
+
+    fcfg = load_frontend_preset(resolve_preset(preset))[0] if preset is not None else FrontendConfig()
     check_choice("--clock", clock, [c.value for c in Clock])
     cfg = CalibrationConfig(frames=frames, settings=settings, seed=seed, beta0=beta0, clock=Clock(clock))
     cal = run(store, fcfg, cfg, out=out)
@@ -125,8 +134,9 @@ def pretrain_encoder(
     out: str = typer.Option(..., "--out", help="New directory for encoder.pt + encoder.json."),
     steps: int = typer.Option(None, "--steps", min=1, help="Bandit rounds = SAC steps (default: config)."),
     seed: int = typer.Option(None, "--seed", min=0, help="Seed of stream, FAST draws and torch (default: config)."),
-    config: str = typer.Option("configs/train.yaml", "--config",
-                               help="YAML with a `pretrain:` section (splits default to `train.splits`)."),
+    config: str = typer.Option(None, "--config",
+                               help="YAML with a `pretrain:` section (splits default to `train.splits`) "
+                                    "[default: configs/train.yaml, shipped with vo-adapt]."),
     device: str = typer.Option(None, "--device", help="torch device: auto, cpu, cuda (default: config)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
@@ -138,7 +148,10 @@ def pretrain_encoder(
     from vo_rl.encoder.pretrain import load_pretrain_config
     from vo_rl.encoder.pretrain import pretrain_encoder as run
 
-    cfg = load_pretrain_config(config, {"steps": steps, "seed": seed, "device": device})
+    from vo_rl.configs import resolve_config
+
+    cfg = load_pretrain_config(resolve_config(config, "train.yaml"),
+                               {"steps": steps, "seed": seed, "device": device})
     enc_id = run(stores, cfg, out, progress=not quiet)
     print(f"{out}: encoder {enc_id} ({cfg.steps} bandit rounds, seed {cfg.seed})")
 
@@ -177,7 +190,8 @@ def embed(
 def train(
     data: list[str] = typer.Option(..., "--data", help="Store(s) with the split's trajectories "
                                    "(repeat for several stores, e.g. 10/20/40 Hz)."),
-    config: str = typer.Option("configs/train.yaml", "--config", help="Training YAML (see configs/train.yaml)."),
+    config: str = typer.Option(None, "--config", help="Training YAML [default: configs/train.yaml, "
+                               "shipped with vo-adapt; copy it from the repository to change it]."),
     out: str = typer.Option(..., "--out", help="Run directory, e.g. runs/NAME (layout: vo_rl/rl/train.py)."),
     section: str = typer.Option("train", "--section",
                                 help="Config section: `train`, or an override section such as `demo`."),
@@ -197,7 +211,9 @@ def train(
 
     overrides = {"total_steps": total_steps, "n_envs": n_envs, "seed": seed, "device": device,
                  "encoder": encoder, "vec_env": "dummy" if dummy_vec_env else None}
-    cfg = load_train_config(config, section, overrides)
+    from vo_rl.configs import resolve_config
+
+    cfg = load_train_config(resolve_config(config, "train.yaml"), section, overrides)
     run_dir = run(data, cfg, out, resume=resume, argv=sys.argv, progress=not quiet)
     print(f"{run_dir}: model.zip ({cfg.total_steps} transitions)")
 
@@ -208,8 +224,9 @@ def pso(
                                    "(repeat for several stores, e.g. 10/20/40 Hz)."),
     out: str = typer.Option(..., "--out", help="Result YAML (parameters, reward, budget, seed, data, split)."),
     split: str = typer.Option("train", "--split", help="Split optimised on: train (the paper) or test."),
-    config: str = typer.Option("configs/train.yaml", "--config",
-                               help="Training YAML: splits and env settings (reward, runtime model, schedule)."),
+    config: str = typer.Option(None, "--config",
+                               help="Training YAML: splits and env settings (reward, runtime model, schedule) "
+                                    "[default: configs/train.yaml, shipped with vo-adapt]."),
     section: str = typer.Option("train", "--section", help="Config section (e.g. `demo`)."),
     budget: int = typer.Option(120, "--budget", min=2, help="Objective evaluations (each plays the whole split)."),
     particles: int = typer.Option(12, "--particles", min=2, help="Swarm size (evaluations per generation)."),
@@ -222,7 +239,10 @@ def pso(
     from vo_rl.baselines.pso import PSOConfig, optimise_static
 
     cfg = PSOConfig(budget=budget, particles=particles, seed=seed, workers=workers)
-    res = optimise_static(data, config, section, split, s, cfg, out, progress=not quiet)
+    from vo_rl.configs import resolve_config
+
+    res = optimise_static(data, str(resolve_config(config, "train.yaml")), section, split, s, cfg, out,
+                          progress=not quiet)
     p = res["params"]
     print(f"{out}: fast_threshold {p['fast_threshold']}, patch_size {p['patch_size']}, ransac_px "
           f"{p['ransac_px']:.4f}; mean reward {res['reward']:.4f} (initial swarm best "
@@ -255,11 +275,13 @@ def evaluate(
 
     Repeated values: `--rates 10 --rates 20` or `--rates 10 20`.
     """
+    from vo_rl.configs import resolve_config
     from vo_rl.evaluation.evaluate import EvalConfig
     from vo_rl.evaluation.evaluate import evaluate as run
 
+    config = str(resolve_config(config, "train.yaml")) if config else ""
     cfg = EvalConfig(data=tuple(data), policies=tuple(policy), out=out, split=split,
-                     rates_hz=tuple(rates), s=tuple(s), seed=seed, config=config or "",
+                     rates_hz=tuple(rates), s=tuple(s), seed=seed, config=config,
                      section=section, workers=workers, bold_among=tuple(bold_among or ()),
                      plots=not no_plots)
     res = run(cfg, progress=not quiet, warn=lambda m: print(f"vo-rl: {m}", file=sys.stderr))

@@ -20,12 +20,14 @@ import re
 from pathlib import Path
 
 from vo_data.errors import UserError
+from vo_rl import configs
 from vo_rl.frontend.config import FrontendParams, load_frontend_preset
 
 #: OpenVINS library defaults (TrackKLT: fast 20, 15x15 window, 2.0 px pixel RANSAC threshold).
 OPENVINS_DEFAULTS = dataclasses.asdict(FrontendParams())
-#: Where the dataset presets live in a checkout (``configs/frontend/NAME.yaml``).
-PRESET_DIR = Path(__file__).resolve().parents[2] / "configs" / "frontend"
+#: Where the dataset presets live: shipped with the package (``configs/frontend/NAME.yaml`` of the
+#: repository, :mod:`vo_rl.configs`).
+PRESET_DIR = configs.preset_dir()
 _EXPLICIT = re.compile(r"^\s*(\d+)\s*,\s*(\d+)\s*,\s*([0-9.eE+-]+)\s*$")
 
 
@@ -53,7 +55,12 @@ def static_params(spec: str, preset_dir: Path = PRESET_DIR):
     elif spec == "openvins":
         values = dict(OPENVINS_DEFAULTS)
     else:
-        path = Path(spec) if spec.endswith((".yaml", ".yml")) else preset_dir / f"{spec}.yaml"
+        path = preset_dir / f"{spec}.yaml"
+        if spec.endswith((".yaml", ".yml")):  # a file, or configs/frontend/NAME.yaml from anywhere
+            try:
+                path = configs.resolve_config(spec, "")
+            except UserError:
+                path = Path(spec)
         if not path.is_file():
             raise UserError(f"static:{spec}: no such preset; expected one of "
                             f"{preset_names(preset_dir)}, FAST,PATCH,RANSAC or a preset .yaml path")

@@ -1,0 +1,1 @@
+../../../configs/frontend/euroc.yaml

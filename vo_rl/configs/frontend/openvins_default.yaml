@@ -1,0 +1,1 @@
+../../../configs/frontend/openvins_default.yaml

@@ -1,0 +1,1 @@
+../../../configs/frontend/tum_vi.yaml

@@ -1,0 +1,1 @@
+../../../configs/frontend/uzhfpv_indoor_45.yaml

@@ -1,0 +1,1 @@
+../../../configs/frontend/uzhfpv_outdoor_45.yaml

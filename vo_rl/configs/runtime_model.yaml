@@ -1,0 +1,1 @@
+../../configs/runtime_model.yaml
