@@ -2,7 +2,8 @@
 
 Each step is one `vo-data` / `vo-rl` invocation, exactly what a user would type; every stage is
 resumable, so a rerun skips finished work. Outputs: data/demo/, runs/demo/, results/demo/ (table.md, table.csv, per-frame
-records, plots).
+records, plots, a contact sheet and a track-overlay video of the test trajectory, whose paths it
+prints last).
 """
 
 from __future__ import annotations
@@ -31,6 +32,9 @@ ENCODER = "runs/demo/encoder"
 RUN = "runs/demo/rl"
 PSO = "results/demo/pso.yaml"
 RESULTS = "results/demo"
+H5 = DEMO / "store_10hz.h5"
+SHEET = f"{RESULTS}/preview_{TEST_TRAJ.replace('/', '_')}_40hz.png"
+VIDEO = f"{RESULTS}/tracks_{TEST_TRAJ.replace('/', '_')}_20hz_blur.mp4"
 
 
 def store(rate_hz: int) -> Path:
@@ -76,6 +80,15 @@ def steps() -> list[tuple[str, list[str]]]:
          ["vo-rl", "evaluate", *data, "--split", "test", "--policy", RUN, "--policy", PSO,
           "--policy", "static:openvins", "--rates", *map(str, RATES), "--s", "1", "3",
           "--config", CONFIG, "--out", RESULTS, "--workers", "2"]),
+        ("Export the 10 Hz store to one HDF5 file (h5py, gzip) and read it back into a store",
+         ["vo-data", "export", s10, str(H5)]),
+        ("HDF5 file -> store (checked like `vo-data validate` before each trajectory is complete)",
+         ["vo-data", "convert", str(H5), str(DEMO / "store_10hz_from_h5.zarr")]),
+        ("Contact sheet of the test trajectory at 40 Hz (RGB, depth, flow, mask, valid, regimes)",
+         ["vo-data", "preview", str(store(40)), "--trajectory", TEST_TRAJ, "--out", SHEET]),
+        ("Track-overlay video of the test trajectory, blur regime, 20 Hz, OpenVINS parameters",
+         ["vo-rl", "track", str(store(20)), "--trajectory", TEST_TRAJ, "--regime", "blur",
+          "--preset", "openvins_default", "--video", VIDEO]),
     ]
 
 
@@ -96,6 +109,8 @@ def main() -> int:
             return rc
         console.print(f"[green]done in {time.perf_counter() - t0:.1f} s")
     console.print(Rule(f"[bold green]demo finished in {time.perf_counter() - t_start:.0f} s"))
+    console.print(f"contact sheet: {ROOT / SHEET}")
+    console.print(f"overlay video: {ROOT / VIDEO}")
     return 0
 
 

@@ -269,6 +269,9 @@ def evaluate(
     bold_among: list[str] = typer.Option(None, "--bold-among", help="Mark best-of-row only among these "
                                          "methods (the paper: RL and PSO); default: all methods."),
     no_plots: bool = typer.Option(False, "--no-plots", help="Skip the figures."),
+    video: bool = typer.Option(False, "--video", help="Also write a track-overlay video per method, s, "
+                               "rate and trajectory (OUT/videos/...; parameters change with the regime "
+                               "for an RL policy)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Evaluate methods on the same frames and seeded regime schedule; write table.md/csv, records, plots.
@@ -283,10 +286,10 @@ def evaluate(
     cfg = EvalConfig(data=tuple(data), policies=tuple(policy), out=out, split=split,
                      rates_hz=tuple(rates), s=tuple(s), seed=seed, config=config,
                      section=section, workers=workers, bold_among=tuple(bold_among or ()),
-                     plots=not no_plots)
+                     plots=not no_plots, video=video)
     res = run(cfg, progress=not quiet, warn=lambda m: print(f"vo-rl: {m}", file=sys.stderr))
     print(res.paths["table.md"].read_text(), end="")
-    print(f"{out}: table.md, table.csv, records/, plots/")
+    print(f"{out}: table.md, table.csv, records/, plots/" + (", videos/" if video else ""))
 
 
 @app.command()

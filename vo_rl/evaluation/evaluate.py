@@ -192,6 +192,8 @@ class EvalConfig:
         workers: processes running (run, s, rate) jobs in parallel.
         bold_among: compare only these methods for best-of-row (default: all).
         plots: write the figures.
+        video: also write a track-overlay video of every trajectory per job
+            (``videos/<run>__s<S>__<RATE>hz/<env>_<difficulty>_<traj>.mp4``).
     """
 
     data: tuple[str, ...]
@@ -206,6 +208,7 @@ class EvalConfig:
     workers: int = 2
     bold_among: tuple[str, ...] = ()
     plots: bool = True
+    video: bool = False
 
     def __post_init__(self) -> None:
         if not self.data:
@@ -273,6 +276,7 @@ class Job:
     seed: int
     path: str
     key: str = field(default="")
+    video_dir: str = ""
 
 
 def job_key(method: MethodSpec, s: float, rate_hz: float, refs: Sequence[Any], env_cfg: Any,
@@ -296,14 +300,25 @@ def run_job(job: Job, progress: Callable[[int], None] | None = None) -> str:
     except ImportError:  # pragma: no cover
         pass
     env_cfg = dataclasses.replace(job.env_cfg, reward=dataclasses.replace(job.env_cfg.reward, s=job.s))
-    if job.method.kind == "rl":
-        torch.set_num_threads(1)
-        controller = PolicyController(job.method.run_dir)
-        records = play(job.refs, env_cfg, job.seed, controller, encoder_id=controller.encoder_id,
-                       embed=controller.embed, progress=progress)
-    else:
-        records = play(job.refs, env_cfg, job.seed, StaticController(job.method.params),
-                       progress=progress)
+    videos = nullcontext(None)
+    if job.video_dir:
+        from vo_rl.evaluation.video import TrajectoryVideos
+
+        budget = env_cfg.reward.budget_ms / (env_cfg.reward.s * env_cfg.runtime_model.beta0)
+        videos = TrajectoryVideos(job.video_dir, (env_cfg.frontend.grid_x, env_cfg.frontend.grid_y), budget,
+                                  f"{job.method.name} s={job.s:g}")
+    with videos as on_update:
+        if job.method.kind == "rl":
+            torch.set_num_threads(1)
+            controller = PolicyController(job.method.run_dir)
+            records = play(job.refs, env_cfg, job.seed, controller, encoder_id=controller.encoder_id,
+                           embed=controller.embed, on_update=on_update, progress=progress)
+        else:
+            records = play(job.refs, env_cfg, job.seed, StaticController(job.method.params),
+                           on_update=on_update, progress=progress)
+    if job.video_dir:
+        atomic.write_json(Path(job.video_dir) / "videos.json", {"key": job.key, "videos": [
+            p.name for p in on_update.paths]})
     for r in records:
         r.update(method=job.method.name, run=job.method.run)
     path = Path(job.path)
@@ -319,10 +334,16 @@ def _job_done(job: Job) -> bool:
     sidecar = Path(job.path).with_suffix(".json")
     if not (sidecar.is_file() and Path(job.path).is_file()):
         return False
+    marks = [sidecar] + ([Path(job.video_dir) / "videos.json"] if job.video_dir else [])
     try:
-        return json.loads(sidecar.read_text()).get("key") == job.key
+        return all(m.is_file() and json.loads(m.read_text()).get("key") == job.key for m in marks)
     except json.JSONDecodeError:
         return False
+
+
+def video_dir(out: Path, run: str, s: float, rate_hz: float) -> Path:
+    """``videos/<run>__s<S>__<RATE>hz`` (named like the job's records)."""
+    return out / "videos" / record_path(out, run, s, rate_hz).stem
 
 
 @dataclass(frozen=True)
@@ -353,7 +374,8 @@ def evaluate(cfg: EvalConfig, *, progress: bool = True, warn: Callable[[str], No
             for m in chosen:
                 key = job_key(m, s, rate, rrefs, env_cfg, cfg.seed)
                 jobs.append(Job(method=m, s=float(s), rate_hz=rate, refs=tuple(rrefs), env_cfg=env_cfg,
-                                seed=cfg.seed, path=str(record_path(out, m.run, s, rate)), key=key))
+                                seed=cfg.seed, path=str(record_path(out, m.run, s, rate)), key=key,
+                                video_dir=str(video_dir(out, m.run, s, rate)) if cfg.video else ""))
     for w in warnings:
         warn(f"warning: {w}")
     todo = [j for j in jobs if not _job_done(j)]

@@ -199,3 +199,47 @@ class TrackVideo:
             self.close()
         else:
             self.abort()
+
+
+class TrajectoryVideos:
+    """One :class:`TrackVideo` per trajectory of a played split (``folder/<env>_<diff>_<traj>.mp4``),
+    fed by :func:`vo_rl.rl.rollout.play`'s ``on_update``; use as a context manager.
+
+    Args:
+        folder: output folder (created).
+        grid: (grid_x, grid_y) of the FAST grid.
+        budget_ms: runtime budget on the model's platform.
+        title: method label shown on every frame.
+        suffix: container (:data:`CODECS`).
+    """
+
+    def __init__(self, folder: str | Path, grid: tuple[int, int], budget_ms: float | None, title: str,
+                 suffix: str = ".mp4") -> None:
+        fourcc_for(f"x{suffix}")
+        self.folder, self.grid, self.budget_ms, self.title, self.suffix = Path(folder), grid, budget_ms, title, suffix
+        self.paths: list[Path] = []
+        self._key: str | None = None
+        self._video: TrackVideo | None = None
+
+    def __call__(self, frame: Any, update: Any, record: dict[str, Any]) -> None:
+        ref = frame.ref
+        if ref.key != self._key:
+            if self._video is not None:
+                self.paths.append(self._video.close())
+            self._key = ref.key
+            self._video = TrackVideo(self.folder / f"{ref.key.replace('/', '_')}{self.suffix}", ref.width,
+                                     ref.height, ref.rate_hz, self.grid, self.budget_ms,
+                                     title=f"{self.title} {ref.key}")
+        self._video.add(frame.gray, update, record, record.get("regime", frame.regime.value))
+
+    def __enter__(self) -> "TrajectoryVideos":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if self._video is None:
+            return
+        if exc_type is None:
+            self.paths.append(self._video.close())
+        else:
+            self._video.abort()
+        self._video = None

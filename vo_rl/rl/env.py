@@ -237,7 +237,8 @@ class FrontendEnv(gym.Env):
         params = action_params.params_from_action(np.asarray(action, dtype=np.float64))
         return self.step_params(params)
 
-    def step_params(self, params: Any, *, records: bool = False):
+    def step_params(self, params: Any, *, records: bool = False,
+                    observe: Callable[[LoaderFrame, Any, dict[str, Any]], None] | None = None):
         """One decision step at explicit frontend parameters; :meth:`step` maps its action to them.
 
         Evaluation steps through here so presets off the action grid (OpenVINS's 2.0 px RANSAC
@@ -248,6 +249,8 @@ class FrontendEnv(gym.Env):
             records: also put one :func:`vo_rl.scoring.record.frame_record` per update into
                 ``info["records"]``, each tagged with ``trajectory, store, regime, rate_hz, s,
                 step`` (this step's index since the reset) and ``split_index``.
+            observe: called as ``observe(frame, update, record)`` for each update of the step (the
+                track-overlay video of an evaluation).
 
         Returns:
             (obs, reward, terminated, truncated, info) as :meth:`step`.
@@ -267,7 +270,12 @@ class FrontendEnv(gym.Env):
                 flows.append(f.flow_px)
                 masks.append(f.flow_mask)
         r = step_reward(results, flows, masks, params.patch_size, self.cfg.reward, self.cfg.runtime_model)
-        step_records = self._records(frames, results, params) if records else None
+        step_records = self._records(frames, results, params) if records or observe else None
+        if observe is not None:
+            for f, upd, rec in zip(frames, results, step_records):
+                observe(f, upd, rec)
+        if not records:
+            step_records = None
         last = frames[-1]
         self._counts[1] = self._counts[0]
         self._counts[0] = _tracked_count(results[-1]) / float(self.cfg.frontend.num_pts)

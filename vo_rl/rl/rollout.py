@@ -53,6 +53,7 @@ class PolicyController:
 def play(refs: Sequence[Any], env_cfg: Any, seed: int, controller: Any, *,
          encoder_id: str | None = None, embed: Callable[[np.ndarray], np.ndarray] | None = None,
          on_obs: Callable[[dict[str, np.ndarray]], None] | None = None,
+         on_update: Callable[[Any, Any, dict[str, Any]], None] | None = None,
          progress: Callable[[int], None] | None = None) -> list[dict[str, Any]]:
     """Play every trajectory of ``refs`` once, in order, with one seeded regime schedule.
 
@@ -65,6 +66,7 @@ def play(refs: Sequence[Any], env_cfg: Any, seed: int, controller: Any, *,
         encoder_id: read cached embeddings ``embed/<id>/<regime>`` where the store has them.
         embed: live embedding of a grey frame where there is no cache.
         on_obs: receives every observation (tests compare them with a bare env's).
+        on_update: receives ``(LoaderFrame, UpdateResult, record)`` of every update (videos).
         progress: called with the number of updates done after each step.
 
     Returns:
@@ -88,7 +90,7 @@ def play(refs: Sequence[Any], env_cfg: Any, seed: int, controller: Any, *,
                 if on_obs is not None:
                     on_obs(obs)
                 params = controller(obs if needs_obs else None)
-                obs, _, _, truncated, info = env.step_params(params, records=True)
+                obs, _, _, truncated, info = env.step_params(params, records=True, observe=on_update)
                 for rec in info["records"]:
                     rec["step"] = step    # numbered across the whole split
                     records.append(rec)

@@ -284,3 +284,37 @@ def test_parallel_evaluation_equals_serial(setup, tmp_path):
                             workers=workers, plots=False), progress=False, warn=lambda m: None)
         tables.append((out / "table.csv").read_text())
     assert tables[0] == tables[1]
+
+
+def test_video_per_method_and_trajectory(setup, tmp_path):
+    import cv2
+
+    from vo_rl.evaluation.evaluate import EvalConfig, evaluate
+
+    base = dict(data=(setup["s10"],), policies=(setup["runs"][0], "static:openvins"), rates_hz=(10.0,),
+                s=(1.0,), config=setup["config"], workers=1, plots=False)
+    evaluate(EvalConfig(out=str(tmp_path / "plain"), **base), progress=False, warn=lambda m: None)
+    res = evaluate(EvalConfig(out=str(tmp_path / "v"), video=True, **base), progress=False, warn=lambda m: None)
+    for run in ("rl_seed0", "openvins"):
+        recs = [json.loads(line) for line in
+                (tmp_path / "v" / "records" / f"{run}__s1__10hz.jsonl").read_text().splitlines()]
+        plain = [json.loads(line) for line in
+                 (tmp_path / "plain" / "records" / f"{run}__s1__10hz.jsonl").read_text().splitlines()]
+
+        def untimed(rs):  # wall-clock fields differ between any two plays
+            return [{k: v for k, v in r.items() if not (k.startswith("time_") or k == "runtime_measured_ms")}
+                    for r in rs]
+
+        assert untimed(recs) == untimed(plain)  # the video does not change the play
+        folder = tmp_path / "v" / "videos" / f"{run}__s1__10hz"
+        assert json.loads((folder / "videos.json").read_text())["videos"] == ["Fixture_Data_easy_P001.mp4"]
+        cap = cv2.VideoCapture(str(folder / "Fixture_Data_easy_P001.mp4"))
+        n = 0
+        while cap.read()[0]:
+            n += 1
+        assert n == len([r for r in recs if r["trajectory"] == "Fixture/Data_easy/P001"]) == FRAMES
+        assert cap.get(cv2.CAP_PROP_FPS) == pytest.approx(10.0)
+    again = evaluate(EvalConfig(out=str(tmp_path / "v"), video=True, **base), progress=False,
+                     warn=lambda m: None)
+    assert json.loads(again.paths["evaluation.json"].read_text())["jobs_run"] == 0
+    assert res.paths["table.csv"].is_file()
