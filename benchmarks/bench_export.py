@@ -144,7 +144,7 @@ def timed(fn, repeat: int) -> tuple[float, float]:
 
 def bench_commands(url: str, repeat: int) -> None:
     from vo_data import store
-    from vo_data.inspect import store_summary
+    from vo_data.report import store_summary
     from vo_data.stages.export import ExportConfig, export
     from vo_data.stages.import_h5 import import_h5
 

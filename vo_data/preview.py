@@ -22,17 +22,16 @@ import numpy as np
 from vo_data import store
 from vo_data.atomic import atomic_path
 from vo_data.errors import UserError
-from vo_data.geometry import (FLOW_CROSS_OCCLUDED, FLOW_OCCLUDED, FLOW_OUT_OF_VIEW, FLOW_OVER_THRESHOLD,
-                              FLOW_VALID)
+from vo_data.geometry import FlowMask
 from vo_data.regimes import IMAGES_GROUP, Regime
 
 #: Mask code -> (RGB colour, label).
 MASK_STYLE = {
-    FLOW_VALID: ((40, 40, 40), "valid"),
-    FLOW_CROSS_OCCLUDED: ((230, 159, 0), "cross-occluded"),
-    FLOW_OCCLUDED: ((213, 94, 0), "occluded"),
-    FLOW_OUT_OF_VIEW: ((86, 180, 233), "out of view"),
-    FLOW_OVER_THRESHOLD: ((204, 121, 167), "over threshold"),
+    FlowMask.VALID: ((40, 40, 40), "valid"),
+    FlowMask.CROSS_OCCLUDED: ((230, 159, 0), "cross-occluded"),
+    FlowMask.OCCLUDED: ((213, 94, 0), "occluded"),
+    FlowMask.OUT_OF_VIEW: ((86, 180, 233), "out of view"),
+    FlowMask.OVER_THRESHOLD: ((204, 121, 167), "over threshold"),
 }
 UNKNOWN_CODE_RGB = (255, 0, 255)
 HOLE_RGB = (255, 0, 0)
@@ -75,7 +74,7 @@ def mask_to_rgb(mask: np.ndarray) -> np.ndarray:
     """Colour (H,W) uint8 flow mask codes by :data:`MASK_STYLE` (magenta: a code not in it)."""
     lut = np.tile(np.array(UNKNOWN_CODE_RGB, np.uint8), (256, 1))
     for code, (rgb, _) in MASK_STYLE.items():
-        lut[code] = rgb
+        lut[int(code)] = rgb
     return lut[mask]
 
 
@@ -190,7 +189,7 @@ def preview(url: str, key: str | None, out: str | Path, frames: str | None = Non
             if i < arr.shape[0]:
                 data[(r, a)] = np.asarray(arr[i])
     depth_lo, depth_hi = _robust_range([v for (_, a), v in data.items() if a == "depth_m"], 1, 99)
-    mags = [np.hypot(*np.moveaxis(v, -1, 0))[data[(r, "flow_mask")] == FLOW_VALID]
+    mags = [np.hypot(*np.moveaxis(v, -1, 0))[data[(r, "flow_mask")] == FlowMask.VALID]
             if (r, "flow_mask") in data else np.hypot(*np.moveaxis(v, -1, 0))
             for (r, a), v in data.items() if a == "flow_px"]
     flow_max = max(_robust_range(mags, 0, 99)[1], 1e-3) if mags else 1.0
@@ -267,7 +266,7 @@ def preview(url: str, key: str | None, out: str | Path, frames: str | None = Non
     fig.text((wx + wheel_px + 8) / width, 1 - (ly + 10) / height,
              f"flow: hue = direction\n(right red, down yellow-\ngreen, left cyan, up violet)\n"
              f"brightness = |flow|, full\nat {flow_max:.2f} px (99th pct.\nof valid pixels shown)", ha="left", va="top", fontsize=8)
-    handles = [Patch(facecolor=np.array(rgb) / 255, edgecolor="k", label=f"{code} {label}")
+    handles = [Patch(facecolor=np.array(rgb) / 255, edgecolor="k", label=f"{int(code)} {label}")
                for code, (rgb, label) in MASK_STYLE.items()]
     fig.legend(handles=handles, loc="upper left", fontsize=8, title="flow mask", title_fontsize=8,
                bbox_to_anchor=(6 / width, 1 - (ly - 10) / height), frameon=False)

@@ -84,7 +84,7 @@ def test_round_trip_is_identical(which, fixture_store, upsampled_store, tmp_path
             if isinstance(arr, zarr.Array):
                 back_arr = zarr.open_group(str(back), mode="r")[key][name]
                 assert back_arr.attrs.asdict() == arr.attrs.asdict(), name
-    from vo_data.inspect import validate_store
+    from vo_data.report import validate_store
 
     assert validate_store(str(back)) == []
 

@@ -12,7 +12,7 @@ import pytest
 
 from conftest import run_vo_data
 from vo_data import store
-from vo_data.geometry import FLOW_OCCLUDED, FLOW_OUT_OF_VIEW, FLOW_VALID
+from vo_data.geometry import FlowMask
 from vo_data.preview import MASK_STYLE, flow_to_rgb, flow_wheel, frame_label, mask_to_rgb, preview
 from vo_data.stages.upsample import UpsampleConfig, upsample
 
@@ -46,8 +46,8 @@ def test_sheet_size_and_panels_show_the_named_frames(fixture_store, tmp_path):
     # mask panel of frame 0: the colours of its codes
     m = cv2.resize(np.asarray(grp["flow_mask"][0]), (192, 192), interpolation=cv2.INTER_NEAREST)
     got = panel(png, sheet.boxes[(0, "flow mask")])
-    inner = cv2.erode((m == FLOW_VALID).astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
-    np.testing.assert_allclose(got[inner].mean(axis=0), MASK_STYLE[FLOW_VALID][0], atol=3)
+    inner = cv2.erode((m == FlowMask.VALID).astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    np.testing.assert_allclose(got[inner].mean(axis=0), MASK_STYLE[FlowMask.VALID][0], atol=3)
     # the last frame has no flow: a grey placeholder, not a colour
     last_flow = panel(png, sheet.boxes[(2, "flow t -> t+1")])[10:-10, 10:-10]
     assert np.ptp(last_flow.reshape(-1, 3).mean(axis=0)) < 3
@@ -69,10 +69,10 @@ def test_flow_colours_follow_the_hsv_wheel():
 
 
 def test_mask_colours():
-    codes = np.array([[FLOW_VALID, FLOW_OCCLUDED, FLOW_OUT_OF_VIEW, 7]], np.uint8)
+    codes = np.array([[FlowMask.VALID, FlowMask.OCCLUDED, FlowMask.OUT_OF_VIEW, 7]], np.uint8)
     rgb = mask_to_rgb(codes)
-    assert [tuple(c) for c in rgb[0]] == [MASK_STYLE[FLOW_VALID][0], MASK_STYLE[FLOW_OCCLUDED][0],
-                                         MASK_STYLE[FLOW_OUT_OF_VIEW][0], (255, 0, 255)]
+    assert [tuple(c) for c in rgb[0]] == [MASK_STYLE[FlowMask.VALID][0], MASK_STYLE[FlowMask.OCCLUDED][0],
+                                         MASK_STYLE[FlowMask.OUT_OF_VIEW][0], (255, 0, 255)]
 
 
 def test_labels_tell_source_from_re_rendered():

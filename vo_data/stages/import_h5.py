@@ -143,7 +143,7 @@ def check_layout(src, attrs: dict[str, Any], where: str) -> tuple[int, int, int,
 
 def _copy(root, task: ImportTask, attrs: dict, t: int, h: int, w: int, data: dict,
           progress: Callable[[int], None] | None) -> int:
-    from vo_data.inspect import validate_trajectory
+    from vo_data.report import validate_trajectory
 
     cfg = task.config
     where = f"{task.h5_path}/{task.key}"
