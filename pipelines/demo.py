@@ -2,7 +2,8 @@
 
 Each step is one `vo-data` / `vo-rl` invocation, exactly what a user would type; every stage is
 resumable, so a rerun skips finished work. Outputs: data/demo/, runs/demo/, results/demo/ (table.md, table.csv, per-frame
-records, plots).
+records, plots, a contact sheet and a track-overlay video of the test trajectory, whose paths it
+prints last).
 """
 
 from __future__ import annotations
@@ -44,6 +45,9 @@ def steps(p: dict | None = None) -> list[tuple[str, list[str]]]:
     synth = ["--frames", str(p["frames"]), "--size", str(p["size"]), "--rate-hz", "10"]
     enc, run, results = p["encoder_dir"], p["run_dir"], p["results_dir"]
     pso = f"{results}/pso.yaml"
+    h5 = str(Path(p["data_dir"]) / "store_10hz.h5")
+    name = p["track_trajectory"].replace("/", "_")
+    sheet, video = f"{results}/preview_{name}_40hz.png", f"{results}/tracks_{name}_20hz_blur.mp4"
     return [
         ("Fixture scenes in the TartanAirV2 layout (training environment)",
          ["vo-data", "synth", raw, "--env", "DemoTrain", "--trajectories", str(p["train_trajectories"]),
@@ -77,6 +81,15 @@ def steps(p: dict | None = None) -> list[tuple[str, list[str]]]:
          ["vo-rl", "evaluate", *data, "--split", "test", "--policy", run, "--policy", pso,
           "--policy", "static:openvins", "--rates", *map(str, rates), "--s", *map(str, p["s"]),
           "--config", CONFIG, "--out", results, "--workers", workers]),
+        ("Export the 10 Hz store to one HDF5 file (h5py, gzip) and read it back into a store",
+         ["vo-data", "export", s10, h5]),
+        ("HDF5 file -> store (checked like `vo-data validate` before each trajectory is complete)",
+         ["vo-data", "convert", h5, str(Path(p["data_dir"]) / "store_10hz_from_h5.zarr")]),
+        ("Contact sheet of the test trajectory at 40 Hz (RGB, depth, flow, mask, valid, regimes)",
+         ["vo-data", "preview", str(store(p, 40)), "--trajectory", p["track_trajectory"], "--out", sheet]),
+        ("Track-overlay video of the test trajectory, blur regime, 20 Hz, OpenVINS parameters",
+         ["vo-rl", "track", str(store(p, 20)), "--trajectory", p["track_trajectory"], "--regime", "blur",
+          "--preset", "openvins_default", "--video", video]),
     ]
 
 
@@ -98,6 +111,9 @@ def main() -> int:
             return rc
         console.print(f"[green]done in {time.perf_counter() - t0:.1f} s")
     console.print(Rule(f"[bold green]demo finished in {time.perf_counter() - t_start:.0f} s"))
+    name = p["track_trajectory"].replace("/", "_")
+    console.print(f"contact sheet: {ROOT / p['results_dir'] / f'preview_{name}_40hz.png'}")
+    console.print(f"overlay video: {ROOT / p['results_dir'] / f'tracks_{name}_20hz_blur.mp4'}")
     return 0
 
 

@@ -17,9 +17,10 @@ app = make_app("vo-data", "TartanAirV2-layout trajectories -> chunked Zarr store
 @app.command()
 def convert(
     raw_root: str = typer.Argument(..., help="Raw data: TartanAirV2 (a root of environments, one "
-                                   "environment, one Data_* folder or one trajectory folder), or "
+                                   "environment, one Data_* folder or one trajectory folder), "
                                    "EuRoC / TUM-VI / UZH-FPV sequences (one sequence folder or a folder "
-                                   "of them), detected from the files."),
+                                   "of them), detected from the files; or an HDF5 file written by "
+                                   "`vo-data export` (or in its layout)."),
     store: str = typer.Argument(..., help="Output Zarr v3 store: a local path or a URL zarr accepts "
                                 "(s3://..., memory://...). An existing store is resumed. A local "
                                 "store is locked while written (a second writer is refused); URL "
@@ -30,7 +31,8 @@ def convert(
                                   "(tcp://host:8786) to use instead of a local cluster."),
     intrinsics: str = typer.Option(None, "--intrinsics", help="fx,fy,cx,cy in pixels (default: the "
                                    "90-degree TartanAir pinhole, fx = fy = W/2, cx = (W-1)/2, cy = (H-1)/2)."),
-    rate_hz: float = typer.Option(10.0, "--rate-hz", help="Frame rate of the raw data, Hz."),
+    rate_hz: float = typer.Option(None, "--rate-hz", help="Frame rate of the raw data, Hz "
+                                  "[default: 10]."),
     chunk_frames: int = typer.Option(8, "--chunk-frames", help="Frames per chunk of the image arrays."),
     camera: str = typer.Option(None, "--camera", help="Raw camera id to read (default lcam_front "
                                "for TartanAirV2, cam0 for the real datasets)."),
@@ -42,12 +44,28 @@ def convert(
     """Stream every raw trajectory or sequence under RAW_ROOT into one chunked Zarr store (resumable).
 
     Real sequences (EuRoC, TUM-VI, UZH-FPV) get grey images/nominal, int64 stamps, the camera
-    model, the IMU and the ground truth at its own stamps (docs/real_datasets.md).
+    model, the IMU and the ground truth at its own stamps (docs/real_datasets.md). RAW_ROOT may
+    also be an HDF5 file (`vo-data export`): its trajectories are read back into the store, array
+    for array, checked like `vo-data validate` before each is marked complete.
     """
     from pathlib import Path
 
     from vo_data.config import check_choice
 
+    if Path(raw_root).is_file():
+        from vo_data.stages.import_h5 import ImportConfig, import_h5
+
+        given = [o for o, v in (("--intrinsics", intrinsics), ("--rate-hz", rate_hz), ("--camera", camera),
+                                ("--format", fmt), ("--calib", calib)) if v is not None]
+        if given:
+            raise UserError(f"{raw_root}: {', '.join(given)} apply to raw folders only; expected none "
+                            "with an HDF5 file (it carries its own K, rate and camera)")
+        report = import_h5(raw_root, store, ImportConfig(chunk_frames=chunk_frames), workers=workers,
+                           scheduler=scheduler)
+        report.print_summary(store)
+        if report.failures:
+            raise typer.Exit(UserError.exit_code)
+        return
     if fmt is not None:
         check_choice("--format", fmt, ("tartanair", "euroc", "tumvi", "uzhfpv"))
     real = fmt in ("euroc", "tumvi", "uzhfpv")
@@ -59,7 +77,7 @@ def convert(
         except UserError:
             real = False
     if real:
-        if intrinsics is not None or rate_hz != 10.0:
+        if intrinsics is not None or rate_hz is not None:
             raise UserError("--intrinsics/--rate-hz: the real datasets take both from their files; "
                             "expected them only with TartanAirV2 data")
         from vo_data.stages.convert_real import RealConvertConfig, convert_real
@@ -72,9 +90,10 @@ def convert(
         return
     if calib is not None:
         raise UserError("--calib: only for EuRoC / TUM-VI / UZH-FPV sequences")
-    camera = camera or "lcam_front"
     from vo_data.stages.convert import ConvertConfig, convert as run_convert
 
+    rate_hz = 10.0 if rate_hz is None else rate_hz
+    camera = "lcam_front" if camera is None else camera
     values = None
     if intrinsics is not None:
         try:
@@ -270,6 +289,64 @@ def upsample(
     report.print_summary(out_store, f" to {rate_hz:g} Hz")
     if report.failures:
         raise typer.Exit(UserError.exit_code)
+
+
+@app.command()
+def export(
+    store: str = typer.Argument(..., help="A vo-adapt Zarr store (path or URL)."),
+    out: str = typer.Argument(..., help="HDF5 file to write (one file; written under a temporary "
+                              "name and renamed when whole)."),
+    trajectory: list[str] = typer.Option(None, "--trajectory", help="Only this trajectory key "
+                                         "(env/difficulty/name); repeatable. Default: every complete one."),
+    arrays: list[str] = typer.Option(None, "--arrays", help="Only these arrays: names or groups "
+                                     "(rgb, depth_m, images, images/blur, ...); repeatable or "
+                                     "comma-separated. Default: every complete array."),
+    compression: str = typer.Option("auto", "--compression", help="HDF5 filter: auto (measured "
+                                    "per array, docs/hdf5.md), none, lzf or gzip-0..9, each "
+                                    "optionally prefixed shuffle+."),
+    chunk_frames: int = typer.Option(1, "--chunk-frames", help="Frames per HDF5 chunk of the image "
+                                     "datasets (1: a reader decodes only the frames it reads)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing OUT that is not "
+                                   "this same export (default: refuse; the same export is skipped)."),
+    threads: int = typer.Option(0, "--threads", help="Compression threads (0: one per core). The "
+                                "file's bytes do not depend on it."),
+) -> None:
+    """Write trajectories of STORE to one HDF5 file whose groups mirror the store (h5py, gzip/lzf).
+
+    Read it back with `vo-data convert OUT STORE`; read it with plain h5py as in docs/hdf5.md.
+    """
+    from vo_data.stages.export import ExportConfig, export as run_export
+
+    names = tuple(a.strip() for spec in (arrays or []) for a in spec.split(",") if a.strip())
+    cfg = ExportConfig(arrays=names, compression=compression, chunk_frames=chunk_frames)
+    report = run_export(store, out, cfg, trajectories=trajectory or None, overwrite=overwrite,
+                        threads=threads)
+    report.print_summary(out)
+    if report.failures:
+        raise typer.Exit(UserError.exit_code)
+
+
+@app.command()
+def preview(
+    store: str = typer.Argument(..., help="A vo-adapt Zarr store (path or URL), any kind: converted, "
+                                "upsampled, augmented, imported."),
+    trajectory: str = typer.Option(None, "--trajectory", help="Trajectory key env/difficulty/name "
+                                   "(default: the first complete one)."),
+    frames: str = typer.Option(None, "--frames", help="Frame indices, comma-separated (negative: from "
+                               "the end), e.g. 0,10,20. Default: 4 evenly spaced frames."),
+    out: str = typer.Option("sheet.png", "--out", help="PNG file to write."),
+    panel_px: int = typer.Option(240, "--panel-px", help="Width of each panel in pixels."),
+) -> None:
+    """Draw a contact sheet: per frame RGB, depth, flow, flow mask, valid and every regime stream.
+
+    Depth has a metre scale, flow the HSV colour wheel as legend, mask codes a legend; each row is
+    labelled with frame index, time stamp and source or re-rendered (docs/preview.md).
+    """
+    from vo_data.preview import preview as draw
+
+    sheet = draw(store, trajectory, out, frames=frames, panel_px=panel_px)
+    print(f"{sheet.path}: {sheet.width}x{sheet.height} px, frames {sheet.frames}, columns "
+          f"{', '.join(sheet.columns)}")
 
 
 def main() -> None:
