@@ -88,9 +88,9 @@ def test_streams_are_frame_aligned_with_rgb(tmp_path):
         same = np.array_equal(s["blur"][i], s["nominal"][i])
         assert same == still, i
     # Moving frame 2 (24 px per interval on both sides x 12.5 ms x 10 Hz = 3 px): the mean of the
-    # periodic frame over horizontal shifts in [-1.5, 1.5] px in linear intensity, computed here
-    # with np.roll and linear interpolation (away from the replicated border).
-    lin = (rgb[2] / 255.0) ** 2.2
+    # periodic grey frame over horizontal shifts in [-1.5, 1.5] px in linear intensity, computed
+    # here with np.roll and linear interpolation (away from the replicated border).
+    lin = (cv2.cvtColor(rgb[2].astype(np.uint8), cv2.COLOR_RGB2GRAY) / 255.0) ** 2.2
     acc = np.zeros_like(lin)
     shifts = (np.arange(600) + 0.5) / 600 * 3.0 - 1.5
     for sh in shifts:
@@ -98,10 +98,9 @@ def test_streams_are_frame_aligned_with_rgb(tmp_path):
         frac = sh - k
         acc += (1 - frac) * np.roll(lin, -k, axis=1) + frac * np.roll(lin, -k - 1, axis=1)
     expected = np.rint(255 * (acc / len(shifts)) ** (1 / 2.2)).astype(np.uint8)
-    expected = cv2.cvtColor(expected, cv2.COLOR_RGB2GRAY)
     inner = (slice(None), slice(4, -4))
     diff = np.abs(s["blur"][2][inner].astype(int) - expected[inner])
-    assert diff.max() <= 2 and diff.mean() < 0.25  # taps vs dense integral, 1/32 px, two roundings
+    assert diff.max() <= 2 and diff.mean() < 0.25  # taps vs dense integral, 1/32 px, rounding
     assert np.abs(s["nominal"][2][inner].astype(int) - expected[inner]).max() > 3
     residual = s["blur_noise"].astype(np.float64) - s["blur"]
     assert 0.5 < residual.std() < 5 and abs(residual.mean()) < 0.5
@@ -324,3 +323,16 @@ def test_flow_blur_matches_a_sub_frame_rendered_reference(tmp_path):
     assert blur.min() >= 40.0 and (blur - nominal).min() >= 2.0, psnr[100.0]
     blur, nominal = psnr[12.5][:, 0], psnr[12.5][:, 1]
     assert blur.min() >= 45.0 and (blur - nominal).min() >= -1.5, psnr[12.5]
+
+
+@pytest.mark.slow
+def test_default_bilinear_grey_blur_at_50_ms_is_within_39_db_of_the_reference(tmp_path):
+    """The stage's defaults (bilinear taps on the grey frame) at a 50 ms exposure: at least 39 dB
+    against renders averaged across the exposure. At 320 px (motion up to ~7 px) the blur is also
+    much closer to them than the sharp frame; at 96 px (~2 px) bilinear look-ups low-pass the
+    frame about as much as the motion does, so there it only has to clear 39 dB (measured values
+    in docs/augment.md)."""
+    psnr = _sub_frame_psnr(tmp_path / "96", (50.0,), frames=(1, 3, 5), interpolation="linear")[50.0]
+    assert psnr[:, 0].min() >= 39.0, psnr
+    psnr = _sub_frame_psnr(tmp_path / "320", (50.0,), frames=(1, 3), size=320, interpolation="linear")[50.0]
+    assert psnr[:, 0].min() >= 39.0 and (psnr[:, 0] - psnr[:, 1]).min() >= 3.0, psnr

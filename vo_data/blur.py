@@ -1,18 +1,21 @@
 """Motion blur from optical flow: a per-pixel line integral over the exposure, in linear intensity.
 
-Pure numpy/OpenCV, no I/O. Two steps, kept apart ("sample, then apply"):
+No I/O. Two steps, kept apart ("sample, then apply"):
 
 1. :func:`exposure_motion` turns the stored flows on both sides of a frame into the image-plane
    displacement of every pixel during the exposure, ``motion_px`` (H,W,2) float32, centred on the
    frame's stamp.
-2. :func:`motion_blur` averages the image along each pixel's own motion segment. A real sensor
-   integrates light, so the average is taken in LINEAR intensity: the 8-bit gamma-encoded image is
-   decoded (``(I/255)**gamma``), averaged, and re-encoded (``L**(1/gamma)``).
+2. :func:`motion_blur` (any channels) and :func:`motion_blur_grey` (the augment stage's, grey)
+   average the image along each pixel's own motion segment. A real sensor integrates light, so
+   the average is taken in LINEAR intensity: the 8-bit gamma-encoded image is decoded
+   (``(I/255)**gamma``), averaged, and re-encoded (``L**(1/gamma)``).
 
 OpenCV has no spatially varying line-integral filter (``filter2D`` applies one kernel to the whole
-image), so the integral is written here as ``n`` bilinear look-ups with ``cv2.remap``, one per tap,
+image), so the integral is written here as ``n`` look-ups with ``cv2.remap``, one per tap,
 accumulated in place on a float32 image; ``n`` is the smallest count that keeps consecutive taps
-under half a pixel apart for the fastest pixel.
+under half a pixel apart for the fastest pixel. What is not a ``remap`` (the exact 8-bit encode,
+the flow inversion's validity test, combining the two halves of the motion) runs as compiled
+passes (:mod:`vo_data.blur_kernels`).
 """
 
 from __future__ import annotations
@@ -22,12 +25,16 @@ import math
 
 import cv2
 import numpy as np
-from scipy import ndimage
 
+from vo_data import blur_kernels as kernels
 from vo_data.errors import expect
 
 #: Largest distance between consecutive taps along a motion segment, in pixels (exclusive).
 MAX_TAP_SPACING_PX = 0.5
+
+#: Fixed-point iterations and convergence tolerance (px) of the backward half's flow inversion.
+INVERT_ITERATIONS = 2
+INVERT_TOL_PX = 0.25
 
 #: Working set per OpenCV thread that keeps one band of the blur in a core's L2 cache, bytes.
 _BAND_BYTES = 1 << 20
@@ -41,6 +48,22 @@ def linear_lut(gamma: float) -> np.ndarray:
 def to_linear(image_u8: np.ndarray, gamma: float) -> np.ndarray:
     """Gamma-decode an 8-bit image: same shape, float32 linear intensity in [0, 1]."""
     return cv2.LUT(image_u8, linear_lut(gamma))
+
+
+@functools.lru_cache(maxsize=8)
+def encode_tables(gamma: float) -> tuple[np.ndarray, np.ndarray]:
+    """Tables for the exact 8-bit encode of :func:`vo_data.blur_kernels.encode` (read-only).
+
+    Returns thresholds (256,) float64, ``((k - 0.5)/255)**gamma`` at k (entry 0 unused), and the
+    code of each bin start ``i / ENCODE_BINS``, (ENCODE_BINS + 1,) int16.
+    """
+    thresholds = np.full(256, -np.inf)
+    thresholds[1:] = ((np.arange(1, 256, dtype=np.float64) - 0.5) / 255.0) ** gamma
+    starts = np.arange(kernels.ENCODE_BINS + 1, dtype=np.float64) / kernels.ENCODE_BINS
+    table = (np.searchsorted(thresholds[1:], starts, side="right")).astype(np.int16)
+    for a in (thresholds, table):
+        a.flags.writeable = False
+    return thresholds, table
 
 
 def from_linear(linear: np.ndarray, gamma: float) -> np.ndarray:
@@ -176,16 +199,82 @@ def motion_blur(image_u8: np.ndarray, motion_px: np.ndarray, gamma: float = 2.2,
     return from_linear(blurred, gamma).reshape(image_u8.shape)
 
 
+def motion_blur_grey(image_u8: np.ndarray, motion_px: np.ndarray, gamma: float = 2.2,
+                     interpolation: int = cv2.INTER_LINEAR) -> np.ndarray:
+    """Motion-blur an 8-bit gamma-encoded grey image along per-pixel motion, in LINEAR intensity.
+
+    :func:`motion_blur` for one channel, with the encode done exactly: the mean of each pixel's
+    taps is mapped to the nearest 8-bit code of ``255 L**(1/gamma)`` by table and thresholds
+    (:func:`encode_tables`, one compiled pass) instead of a float32 ``pow`` and rounding, so a
+    decoded code always encodes back to itself. The augment stage's blur: the regime streams are
+    grey, and blurring the grey image rather than each colour channel costs a third and changes
+    the PSNR against a sub-frame rendered reference by under 0.2 dB (docs/augment.md).
+
+    Args:
+        image_u8: (H,W) uint8, gamma-encoded.
+        motion_px: (H,W,2) float32 displacement over the exposure, centred on the frame.
+        gamma: display gamma of the encoding (> 0).
+        interpolation: ``cv2.INTER_LINEAR`` (bilinear taps) or ``cv2.INTER_CUBIC``.
+
+    Returns:
+        (H,W) uint8; ``image_u8`` itself (a copy) where no pixel moves, and pixels with zero motion
+        keep their bytes.
+    """
+    expect(image_u8.dtype == np.uint8 and image_u8.ndim == 2,
+           f"image: dtype {image_u8.dtype}, shape {image_u8.shape}; expected (H,W) uint8")
+    expect(gamma > 0, f"gamma = {gamma!r}; expected a value > 0")
+    _check_motion(image_u8.shape, motion_px)
+    if not np.any(motion_px):
+        return image_u8.copy()
+    blurred = motion_blur_linear(to_linear(image_u8, gamma), motion_px, cv2.BORDER_REPLICATE,
+                                 interpolation=interpolation)
+    out = np.empty(image_u8.shape, np.uint8)
+    thresholds, table = encode_tables(float(gamma))
+    kernels.encode_image(blurred, thresholds, table, out)
+    return out
+
+
+def _fixed_point(neg_f: np.ndarray, iterations: int) -> tuple[np.ndarray, np.ndarray]:
+    """Iterate ``g = f(q - g)`` from ``g = f(q)`` on the negated flow ``neg_f`` = -f (0 where
+    invalid): each step is one relative ``cv2.remap`` (-g is the look-up offset), bilinear, border
+    replicated. Returns (-g, -f(q - g)): the solution and the look-up its residual needs."""
+    relative = cv2.INTER_LINEAR | cv2.WARP_RELATIVE_MAP
+    neg_g = neg_f.copy()
+    nxt = np.empty_like(neg_f)
+    for _ in range(iterations):
+        cv2.remap(neg_f, neg_g, None, relative, dst=nxt, borderMode=cv2.BORDER_REPLICATE)
+        neg_g, nxt = nxt, neg_g
+    cv2.remap(neg_f, neg_g, None, relative, dst=nxt, borderMode=cv2.BORDER_REPLICATE)
+    return neg_g, nxt
+
+
+def _masked(flow: np.ndarray, mask: np.ndarray | None, sign: float) -> tuple[np.ndarray, np.ndarray]:
+    """(sign * flow where valid else 0, validity (H,W) uint8); valid = finite and mask 0."""
+    flow = np.ascontiguousarray(flow, dtype=np.float32)
+    h, w = flow.shape[:2]
+    out = np.empty((h, w, 2), np.float32)
+    ok = np.empty((h, w), np.uint8)
+    m = np.zeros((1, 1), np.uint8) if mask is None else np.ascontiguousarray(mask, dtype=np.uint8)
+    kernels.masked_flow(flow, m, mask is not None, np.float32(sign), out, ok)
+    return out, ok
+
+
+def _padded(ok_u8: np.ndarray) -> np.ndarray:
+    """A validity mask with a border of zeros (what the compiled inversion check reads)."""
+    return cv2.copyMakeBorder(ok_u8, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+
+
 def invert_flow(flow_px: np.ndarray, valid: np.ndarray, iterations: int = 5,
                 tol_px: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
     """Resample a flow a -> b, stored at a's pixels, onto b's pixels (the flow that arrives there).
 
-    Solves ``g(q) = f(q - g(q))`` by fixed-point iteration, bilinear look-ups of ``f`` with
-    ``cv2.remap``, starting from ``g = f(q)`` (smooth motion; the error shrinks by the flow's
-    gradient, about 0.1 for camera motion, per iteration). A pixel is valid where the iteration
-    converged to within ``tol_px``, its source ``q - g`` lies inside the image, and all four flow
-    samples around the source are valid (no mixing across masked pixels). Disoccluded pixels of b
-    have no source and come out invalid.
+    Solves ``g(q) = f(q - g(q))`` by fixed-point iteration, bilinear look-ups of ``f`` (0 where
+    invalid) with a relative ``cv2.remap``, starting from ``g = f(q)`` (smooth motion; the error
+    shrinks by the flow's gradient, about 0.1 for camera motion, per iteration). A pixel is valid
+    where the iteration converged to within ``tol_px``, its source ``q - g`` lies inside the
+    image, and every flow sample around the source with non-zero bilinear weight is valid (no
+    mixing across masked pixels; compiled check, :func:`vo_data.blur_kernels.inversion_valid`).
+    Disoccluded pixels of b have no source and come out invalid.
 
     Args:
         flow_px: (H,W,2) float32 flow a -> b at a's pixels.
@@ -196,30 +285,20 @@ def invert_flow(flow_px: np.ndarray, valid: np.ndarray, iterations: int = 5,
     Returns:
         (flow at b's pixels (H,W,2) float32, finite everywhere; valid (H,W) bool).
     """
-    h, w = valid.shape
-    valid_u8 = valid.astype(np.uint8)
-    flow = cv2.copyTo(np.ascontiguousarray(flow_px, dtype=np.float32), valid_u8)  # 0 where invalid
-    grid = _pixel_grid(h, w)
-    g = flow.copy()
-    src = np.empty_like(g)
-    for _ in range(iterations):
-        cv2.subtract(grid, g, dst=src)
-        cv2.remap(flow, src, None, cv2.INTER_LINEAR, dst=g, borderMode=cv2.BORDER_REPLICATE)
-    cv2.subtract(grid, g, dst=src)
-    residual = cv2.remap(flow, src, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    cv2.subtract(residual, g, dst=residual)
-    # Bilinear validity of 1 means all four neighbours are valid; outside the image counts as invalid.
-    support = cv2.remap(valid_u8.astype(np.float32), src, None, cv2.INTER_LINEAR,
-                        borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
-    sx, sy = cv2.split(src)
-    rx, ry = cv2.split(residual)
-    ok = ((sx >= -0.5) & (sx <= w - 0.5) & (sy >= -0.5) & (sy <= h - 0.5)
-          & (support >= 1.0 - 1e-4) & (cv2.magnitude(rx, ry) <= tol_px))
-    return g, ok
+    ok = np.ascontiguousarray(valid, dtype=np.uint8)
+    neg_f = cv2.copyTo(-np.ascontiguousarray(flow_px, dtype=np.float32), ok)  # 0 where invalid
+    neg_g, neg_f_src = _fixed_point(neg_f, iterations)
+    good = np.empty(valid.shape, np.bool_)
+    kernels.inversion_valid(neg_g, neg_f_src, _padded(ok), float(tol_px), good)
+    return -neg_g, good
 
 
 def fill_invalid(motion_px: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Give each invalid pixel the motion of its nearest valid pixel (Euclidean); zeros if none valid.
+    """Give each invalid pixel the motion of its nearest valid pixel; zeros if none valid.
+
+    Nearest by OpenCV's 5x5 chamfer distance (``cv2.distanceTransformWithLabels``, DIST_L2 with
+    the 5x5 mask: within about 2 % of the Euclidean distance; exact along rows and columns),
+    about 4x faster than an exact Euclidean transform at 640 px.
 
     Args:
         motion_px: (H,W,2) float32.
@@ -232,8 +311,16 @@ def fill_invalid(motion_px: np.ndarray, valid: np.ndarray) -> np.ndarray:
         return motion_px
     if not valid.any():
         return np.zeros_like(motion_px)
-    rows, cols = ndimage.distance_transform_edt(~valid, return_distances=False, return_indices=True)
-    return motion_px[rows, cols]
+    invalid = (~valid).view(np.uint8)
+    _, labels = cv2.distanceTransformWithLabels(invalid, cv2.DIST_L2, cv2.DIST_MASK_5,
+                                                labelType=cv2.DIST_LABEL_PIXEL)
+    # DIST_LABEL_PIXEL numbers the zero (valid) pixels 1, 2, ... in raster order
+    sources = np.flatnonzero(valid.reshape(-1))
+    out = motion_px.copy()
+    flat = out.reshape(-1, 2)
+    holes = np.flatnonzero(invalid.reshape(-1))
+    flat[holes] = motion_px.reshape(-1, 2)[sources[labels.reshape(-1)[holes] - 1]]
+    return out
 
 
 def exposure_motion(flow_prev: np.ndarray | None, flow_next: np.ndarray | None,
@@ -275,24 +362,16 @@ def exposure_motion(flow_prev: np.ndarray | None, flow_next: np.ndarray | None,
     if exposure_s == 0:
         return np.zeros((h, w, 2), np.float32)
 
-    def valid_of(flow: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
-        ok = np.isfinite(flow[..., 0] + flow[..., 1])  # NaN and inf propagate through the sum
-        return ok if mask is None else ok & (mask == 0)
-
-    halves = []
-    if flow_next is not None:
-        f = np.ascontiguousarray(flow_next, dtype=np.float32)
-        ok = valid_of(f, mask_next)
-        halves.append((cv2.copyTo(f, ok.view(np.uint8)), ok))  # zeros where invalid
+    fwd, ok_fwd = _masked(flow_next, mask_next, 1.0) if flow_next is not None else (None, None)
     if flow_prev is not None:
-        p = np.ascontiguousarray(flow_prev, dtype=np.float32)
-        halves.append(invert_flow(p, valid_of(p, mask_prev)))
-    total = np.zeros((h, w, 2), np.float32)
-    count = np.zeros((h, w), np.float32)
-    for f, ok in halves:
-        total += f if len(halves) == 1 else cv2.copyTo(f, ok.view(np.uint8))
-        count += ok
-    valid = count > 0
-    motion = total
-    motion *= (np.float32(exposure_s * rate_hz) / np.maximum(count, np.float32(1.0)))[..., None]
+        neg_prev, ok_prev = _masked(flow_prev, mask_prev, -1.0)
+        neg_g, neg_f_src = _fixed_point(neg_prev, INVERT_ITERATIONS)
+    motion = np.empty((h, w, 2), np.float32)
+    valid = np.empty((h, w), np.bool_)
+    empty2, empty1 = np.zeros((1, 1, 2), np.float32), np.zeros((1, 1), np.uint8)
+    kernels.combine_halves(empty2 if fwd is None else fwd, empty1 if fwd is None else ok_fwd,
+                           fwd is not None, empty2 if flow_prev is None else neg_g,
+                           empty2 if flow_prev is None else neg_f_src,
+                           empty1 if flow_prev is None else _padded(ok_prev), flow_prev is not None,
+                           INVERT_TOL_PX, float(exposure_s * rate_hz), motion, valid)
     return fill_invalid(motion, valid)

@@ -97,8 +97,9 @@ def augment(
                                 "are computed in linear intensity)."),
     seed: int = typer.Option(0, "--seed", help="Noise seed; a frame's noise depends only on (seed, "
                              "trajectory, frame index)."),
-    interpolation: str = typer.Option("cubic", "--interpolation", help="How the blur's taps sample "
-                                      "the frame: cubic, or linear (bilinear: about 3x faster, softer)."),
+    interpolation: str = typer.Option("linear", "--interpolation", help="How the blur's taps sample "
+                                      "the frame: linear (bilinear), or cubic (sharper, about 2x the "
+                                      "blur's time; docs/augment.md)."),
     force: bool = typer.Option(False, "--force", help="Rebuild streams already complete with other "
                                "parameters (default: refuse)."),
     workers: int = typer.Option(1, "--workers", help="Local dask worker processes "

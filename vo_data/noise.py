@@ -1,6 +1,6 @@
 """Gamma-domain sensor noise: additive Gaussian noise on linear intensity, and its seeding.
 
-Pure numpy, no I/O. The model (seed paper, "Sensor Noise"): for a noise-free image ``I`` in [0, 1],
+numpy and one compiled pass (:mod:`vo_data.blur_kernels`), no I/O. The model (seed paper, "Sensor Noise"): for a noise-free image ``I`` in [0, 1],
 ``I_noisy = clip(I**gamma + eps, 0, 1)**(1/gamma)`` with ``eps ~ N(0, sigma**2)``, gamma 2.2 and
 sigma 0.0125 by default. Sample, then apply: :func:`sample_eps` draws ``eps`` from an explicit
 generator, :func:`apply_gamma_noise` is deterministic given it. :func:`frame_rng` makes the noise
@@ -14,6 +14,8 @@ import hashlib
 
 import numpy as np
 
+from vo_data import blur_kernels
+from vo_data.blur import encode_tables, linear_lut
 from vo_data.errors import expect
 
 DEFAULT_SIGMA = 0.0125
@@ -59,7 +61,9 @@ def gamma_noise(image_u8: np.ndarray, sigma: float = DEFAULT_SIGMA, gamma: float
         rng: the generator (e.g. :func:`frame_rng`); required when ``sigma > 0``.
 
     Returns:
-        Same shape, uint8 (rounded to nearest). Exactly ``image_u8`` when ``sigma == 0``.
+        Same shape, uint8: the nearest 8-bit code of ``clip(decode(I) + sigma z, 0, 1)``, with ``z``
+        the generator's ``standard_normal`` draw of the image's shape (float32), so the model of
+        :func:`apply_gamma_noise` with ``eps = sigma z``. Exactly ``image_u8`` when ``sigma == 0``.
     """
     expect(image_u8.dtype == np.uint8, f"image: dtype {image_u8.dtype}; expected uint8")
     expect(sigma >= 0, f"sigma = {sigma!r}; expected a value >= 0")
@@ -67,7 +71,11 @@ def gamma_noise(image_u8: np.ndarray, sigma: float = DEFAULT_SIGMA, gamma: float
     if sigma == 0:
         return image_u8.copy()
     expect(rng is not None, "gamma_noise: sigma > 0 needs an rng (numpy.random.Generator)")
-    image01 = image_u8.astype(np.float32) * np.float32(1.0 / 255.0)
-    encoded = apply_gamma_noise(image01, sample_eps(image_u8.shape, sigma, rng), gamma)
-    encoded *= np.float32(255.0)
-    return np.rint(encoded, out=encoded).astype(np.uint8)
+    z = rng.standard_normal(image_u8.shape, dtype=np.float32)
+    image = np.ascontiguousarray(image_u8)
+    out = np.empty_like(image)
+    thresholds, table = encode_tables(float(gamma))
+    # one compiled pass: decode (table), add sigma * z, clip, exact 8-bit encode
+    blur_kernels.gamma_noise(image.reshape(image.shape[0], -1), z.reshape(image.shape[0], -1), float(sigma),
+                             linear_lut(float(gamma)), thresholds, table, out.reshape(image.shape[0], -1))
+    return out

@@ -5,17 +5,20 @@ requested regime (:class:`vo_data.regimes.Regime`), an array ``images/<regime>``
 the same T as ``rgb``:
 
 - ``nominal``: OpenCV's RGB -> gray (``cv2.COLOR_RGB2GRAY``) of ``rgb``;
-- ``blur``: the RGB frame motion-blurred along its own flow (:func:`vo_data.blur.exposure_motion`
-  from the flows on both sides of the frame, then :func:`vo_data.blur.motion_blur`, integrated in
-  linear intensity per colour channel, as the sensor would), then converted to gray;
+- ``blur``: the ``nominal`` frame motion-blurred along its own flow
+  (:func:`vo_data.blur.exposure_motion` from the flows on both sides of the frame, then
+  :func:`vo_data.blur.motion_blur_grey`, integrated in linear intensity, as the sensor would);
 - ``blur_noise``: gamma-domain Gaussian noise (:func:`vo_data.noise.gamma_noise`) on the ``blur``
   gray frame, drawn from :func:`vo_data.noise.frame_rng` (seed, trajectory key, frame index).
 
-Blurring the RGB before the gray conversion keeps the streams consistent: with no motion ``blur``
-equals ``nominal`` byte for byte.
+With no motion ``blur`` equals ``nominal`` byte for byte. Blurring the grey frame rather than each
+colour channel before the grey conversion (augment_version 1) costs a third and moves the PSNR
+against a sub-frame rendered reference by under 0.2 dB (docs/augment.md).
 
 Streaming: ``chunk_frames`` (the ``rgb`` chunk) frames at a time, plus one flow on each side, so
-memory is bounded whatever T is; every block is written as whole chunks.
+memory is bounded whatever T is; every block is written as whole chunks. A reader thread decodes
+block k+1 and a writer thread compresses block k-1 while block k is computed
+(:class:`vo_data.stages.runner.BlockWriter`), so memory holds three blocks.
 
 Resumable and idempotent, like convert: an array starts with ``complete = false`` and is marked
 complete after its last chunk; the trajectory's ``stages`` attr then records the run. A rerun
@@ -28,6 +31,7 @@ computed from it, e.g. embeddings).
 from __future__ import annotations
 
 import dataclasses
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -36,19 +40,21 @@ import cv2
 import numpy as np
 
 from vo_data import __version__, store
-from vo_data.blur import exposure_motion, motion_blur
+from vo_data.blur import exposure_motion, motion_blur_grey
 from vo_data.config import check_choice, check_range, config_to_dict
 from vo_data.errors import UserError
 from vo_data.noise import frame_rng, gamma_noise
 from vo_data.regimes import Regime
 from vo_data.parallel import runs_serially
-from vo_data.stages.runner import (FAILED, SKIPPED, Outcome, StageReport, complete_group, resolve_url,
-                                   run_stage)
+from vo_data.stages.runner import (FAILED, SKIPPED, BlockWriter, Outcome, StageReport, complete_group,
+                                   resolve_url, run_stage)
 
 STAGE = "augment"
 DONE = "augmented"
 #: Bump when anything changes the bytes a stream gets for the same parameters.
-AUGMENT_VERSION = 1
+#: 2: blur of the grey frame (was: of each RGB channel), exact 8-bit encode, compiled flow
+#: inversion check, 2 fixed-point iterations (was 5), chamfer nearest fill, default bilinear taps.
+AUGMENT_VERSION = 2
 GRAY_CONVERSION = "cv2.COLOR_RGB2GRAY"
 #: Tap interpolation name -> OpenCV flag.
 INTERPOLATIONS = {"linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC}
@@ -76,10 +82,11 @@ class AugmentConfig:
         noise_sigma: std of the additive noise on linear intensity in [0, 1] (>= 0).
         gamma: encoding gamma of the 8-bit images (> 0), for blur and noise.
         seed: noise seed (>= 0); a frame's noise depends on (seed, trajectory key, frame index).
-        interpolation: how the blur's taps sample the frame: ``cubic`` (default) or ``linear``
-            (bilinear, about 3x faster). Bilinear look-ups at fractional positions also low-pass
-            the image: on the fixture scenes (96 px, 12.5 ms) bilinear taps match a sub-frame
-            rendered reference 5 dB worse than cubic ones (README, "Augment").
+        interpolation: how the blur's taps sample the frame: ``linear`` (bilinear, default) or
+            ``cubic`` (about 2x the stage's blur time). Bilinear look-ups at fractional positions
+            also low-pass the image: against a sub-frame rendered reference (640 px fixture)
+            bilinear taps score 41.6-42.4 dB at a 50 ms exposure (cubic 42.5-43.6) and 42.3-43.2 dB
+            at 12.5 ms (cubic 45.9-47.4) (docs/augment.md).
     """
 
     regimes: tuple[Regime, ...] = tuple(Regime)
@@ -87,7 +94,7 @@ class AugmentConfig:
     noise_sigma: float = 0.0125
     gamma: float = 2.2
     seed: int = 0
-    interpolation: str = "cubic"
+    interpolation: str = "linear"
 
     def __post_init__(self) -> None:
         if not self.regimes:
@@ -112,7 +119,7 @@ def stream_params(regime: Regime, config: AugmentConfig) -> dict:
     """The attrs that determine ``images/<regime>``'s bytes (compared to skip or refuse a rebuild)."""
     params: dict = {"regime": regime.value, "gray": GRAY_CONVERSION, "augment_version": AUGMENT_VERSION}
     if regime.needs_blur:
-        params.update(exposure_s=config.exposure_s, gamma=config.gamma, blur_space="linear rgb",
+        params.update(exposure_s=config.exposure_s, gamma=config.gamma, blur_space="linear gray",
                       interpolation=config.interpolation)
     if regime.needs_noise:
         params.update(noise_sigma=config.noise_sigma, seed=config.seed, noise_space="linear gray")
@@ -160,8 +167,9 @@ def augment_frames(rgb: np.ndarray, flows: np.ndarray, masks: np.ndarray, first_
         return flows[j - first_flow], masks[j - first_flow]
 
     for b, i in enumerate(frames):
+        grey = cv2.cvtColor(rgb[b], cv2.COLOR_RGB2GRAY)
         if Regime.NOMINAL in out:
-            cv2.cvtColor(rgb[b], cv2.COLOR_RGB2GRAY, dst=out[Regime.NOMINAL][b])
+            out[Regime.NOMINAL][b] = grey
         if not need_blur:
             continue
         (f_prev, m_prev), (f_next, m_next) = flow_at(i - 1), flow_at(i)
@@ -169,8 +177,7 @@ def augment_frames(rgb: np.ndarray, flows: np.ndarray, masks: np.ndarray, first_
             motion = np.zeros((h, w, 2), np.float32)
         else:
             motion = exposure_motion(f_prev, f_next, m_prev, m_next, config.exposure_s, rate_hz)
-        blurred = cv2.cvtColor(motion_blur(rgb[b], motion, config.gamma,
-                                           INTERPOLATIONS[config.interpolation]), cv2.COLOR_RGB2GRAY)
+        blurred = motion_blur_grey(grey, motion, config.gamma, INTERPOLATIONS[config.interpolation])
         if Regime.BLUR in out:
             out[Regime.BLUR][b] = blurred
         if Regime.BLUR_NOISE in out:
@@ -228,18 +235,30 @@ def _build(group, task: AugmentTask, todo: list[Regime], progress: Callable[[int
     arrays = {r: store.add_array(group, r.array_path, (t, h, w), np.uint8, stream_params(r, cfg),
                                  chunk_frames=chunk) for r in todo}
     need_flow = any(r.needs_blur for r in todo)
-    for start, stop in store.iter_chunk_ranges(t, chunk):
-        rgb = np.asarray(rgb_arr[start:stop])
-        f0, f1 = max(start - 1, 0), min(stop, t - 1)  # flows i-1 and i for every frame of the block
+
+    def read(start: int, stop: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        """The block's rgb and the flows i-1 and i of each of its frames (first flow index)."""
+        f0, f1 = max(start - 1, 0), min(stop, t - 1)
         if need_flow and f1 > f0:
             flows, masks = np.asarray(flow_arr[f0:f1]), np.asarray(mask_arr[f0:f1])
         else:
             flows, masks = np.zeros((0, h, w, 2), np.float32), np.zeros((0, h, w), np.uint8)
-        block = augment_frames(rgb, flows, masks, f0, range(start, stop), t, rate_hz, task.key, block_cfg)
+        return np.asarray(rgb_arr[start:stop]), flows, masks, f0
+
+    def write(start: int, block: dict) -> int:
         for r in todo:
             store.write_frames(arrays[r], start, block[r])
-        if progress is not None:
-            progress(stop - start)
+        return len(block[todo[0]])
+
+    ranges = list(store.iter_chunk_ranges(t, chunk))
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="augment-read") as reader, \
+            BlockWriter("augment-write", progress) as writer:
+        ahead = reader.submit(read, *ranges[0]) if ranges else None
+        for k, (start, stop) in enumerate(ranges):
+            rgb, flows, masks, f0 = ahead.result()
+            ahead = reader.submit(read, *ranges[k + 1]) if k + 1 < len(ranges) else None
+            block = augment_frames(rgb, flows, masks, f0, range(start, stop), t, rate_hz, task.key, block_cfg)
+            writer.submit(write, start, block)
     for r in todo:
         store.mark_array_complete(arrays[r])
     record = {**config_to_dict(block_cfg), "augment_version": AUGMENT_VERSION, "force": task.force}

@@ -22,7 +22,6 @@ incomplete, and the run exits non-zero. Fix the file and rerun: only the failed 
 
 from __future__ import annotations
 
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -34,8 +33,8 @@ from vo_data import __version__, store
 from vo_data.config import check_range, config_to_dict
 from vo_data.errors import UserError
 from vo_data.geometry import intrinsics_from_values, intrinsics_matrix, ned_body_to_opencv
-from vo_data.stages.runner import (FAILED, SKIPPED, Outcome, StageReport, finished_frames, resolve_url,
-                                   run_stage)
+from vo_data.stages.runner import (FAILED, SKIPPED, BlockWriter, Outcome, StageReport, finished_frames,
+                                   resolve_url, run_stage)
 from vo_data.tartanair import (
     DEFAULT_CAMERA,
     RawTrajectory,
@@ -138,14 +137,6 @@ class _Block:
         return n
 
 
-def _wait(pending: Future | None, progress: Callable[[int], None] | None) -> None:
-    """Wait for a block's write (re-raising its error) and count its frames."""
-    if pending is not None:
-        n = pending.result()
-        if progress is not None:
-            progress(n)
-
-
 def convert_trajectory(task: ConvertTask, progress: Callable[[int], None] | None = None) -> Outcome:
     """Convert one raw trajectory into its group of the store (a task for :func:`run_tasks`).
 
@@ -195,8 +186,7 @@ def _write_trajectory(root: zarr.Group, traj: RawTrajectory, cfg: ConvertConfig,
     # refilled and before the group is marked complete, so the bytes are those of a serial run.
     c = cfg.chunk_frames
     blocks = [_Block(c, h, w) for _ in range(min(2, -(-t // c)))]
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="convert-write") as writer:
-        pending: Future | None = None
+    with BlockWriter("convert-write", progress) as writer:
         for k, (start, stop) in enumerate(store.iter_chunk_ranges(t, c)):
             b, n, nf = blocks[k % len(blocks)], stop - start, min(stop, t - 1) - start
             for j, i in enumerate(range(start, stop)):  # decoded straight into the block's frames
@@ -204,9 +194,7 @@ def _write_trajectory(root: zarr.Group, traj: RawTrajectory, cfg: ConvertConfig,
                 read_depth(depth_paths[i], hw, out=b.depth[j], finite=True)
             for j, i in enumerate(range(start, start + nf)):
                 read_flow(flow_paths[i], hw, out=(b.flow[j], b.mask[j]))
-            _wait(pending, progress)  # block k-1 written: its buffers are free for block k+1
-            pending = writer.submit(b.write, out, start, n, nf)
-        _wait(pending, progress)
+            writer.submit(b.write, out, start, n, nf)  # after block k-1's write: its buffers are free
     store.append_stage(group, STAGE, stage_config(cfg), __version__)
     store.mark_complete(group)
     return t

@@ -10,6 +10,7 @@ store's consolidated metadata; :meth:`StageReport.print_summary` is the CLI's cl
 
 from __future__ import annotations
 
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -64,6 +65,48 @@ class StageReport:
             print(f"vo-data: error: {f.error}", file=sys.stderr)
         print(f"{where}: {self.count(self.done)} {self.done}{detail}, {self.count(SKIPPED)} already "
               f"complete, {self.count(FAILED)} failed")
+
+
+class BlockWriter:
+    """One writer thread that writes (compresses) block k while the caller computes block k+1.
+
+    ``submit(fn, *args)`` first waits for the previous block's write (re-raising its error and
+    counting its frames on ``progress``), then hands ``fn(*args)`` (which returns the number of
+    frames it wrote) to the thread. So at most one block is in flight: a caller that alternates
+    two sets of buffers may refill the one submitted two blocks ago, and every write has ended
+    when the ``with`` block exits (before a group or array is marked complete), so the bytes are
+    those of a serial run. Zarr's codecs and OpenCV/numba kernels release the GIL, so the two
+    overlap on two cores.
+    """
+
+    def __init__(self, name: str, progress: Callable[[int], None] | None = None) -> None:
+        self.progress = progress
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix=name)
+        self._pending: Future | None = None
+
+    def wait(self) -> None:
+        """Wait for the block in flight (re-raising its error) and count its frames."""
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            n = pending.result()
+            if self.progress is not None:
+                self.progress(n)
+
+    def submit(self, fn: Callable[..., int], *args: Any) -> None:
+        self.wait()
+        self._pending = self._pool.submit(fn, *args)
+
+    def __enter__(self) -> "BlockWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        try:
+            if exc_type is None:
+                self.wait()
+            elif self._pending is not None:
+                self._pending.exception()  # let it end; the caller's error is the one reported
+        finally:
+            self._pool.shutdown(wait=True)
 
 
 def resolve_url(url: str, workers: int, scheduler: str | None) -> str:
