@@ -1,25 +1,40 @@
 """Benchmark: motion blur and gamma noise per frame, against taps x cv2.remap measured in the same run.
 
-Prints ms per frame for blur (grey and RGB), exposure motion, noise, the blur's ratio to its floor
-(the same number of ``cv2.remap`` calls on the same float32 linear image with the same map type,
-nothing else; goal <= 1.5x), and peak memory.
+Prints
+- kernels, on a synthetic frame: ms per frame for blur (grey and RGB), exposure motion, noise, the
+  blur's ratio to its floor (the same number of ``cv2.remap`` calls on the same float32 linear
+  image with the same map type, nothing else; goal <= 1.5x), and peak memory;
+- the whole stage as a user runs it, ``vo-data augment STORE --regime all`` in a fresh process on
+  stores of a 4- and a 10-frame 640 px fixture trajectory (decode, exposure motion, blur, noise,
+  compression, writes of all three streams): (long - short) / (extra source frames), wall and CPU
+  (all threads), against the floor of the same run, summed over the same frames: ``taps``
+  single-channel float32 bilinear ``cv2.remap`` with ``taps = 1 + ceil(L / 0.5 px)``, ``L`` the
+  99th percentile of the frame's flow magnitude x exposure x rate, plus one noise pass (drawing the
+  frame's float32 standard normals with numpy's default generator); goal <= 3x;
+- with ``--scaling``: two trajectories with ``--workers 1`` and ``--workers 2``.
 
-    .venv/bin/python benchmarks/bench_augment.py [--size 640] [--flow-px 48] [--repeats 10]
+    .venv/bin/python benchmarks/bench_augment.py [--size 640] [--flow-px 48] [--repeats 10] [--scaling]
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import resource
 import statistics
+import tempfile
 import time
 import tracemalloc
+from pathlib import Path
 
 import cv2
 import numpy as np
 
-from vo_data.blur import exposure_motion, motion_blur, motion_blur_linear, tap_count, to_linear
+from vo_data.blur import (exposure_motion, motion_blur, motion_blur_grey, motion_blur_linear, tap_count,
+                          to_linear)
 from vo_data.noise import frame_rng, gamma_noise
+
+import stage_timing as st
 
 
 def _timed(fn, repeats: int) -> float:
@@ -58,6 +73,78 @@ def _scene(size: int, flow_px: float, seed: int = 0):
     return rgb, flow_prev, flow_next
 
 
+def stage_floor(url: str, frames: range, exposure_s: float, repeats: int) -> tuple[float, float, int]:
+    """The issue's floor summed over ``frames`` of the store's trajectory: (wall ms, thread CPU ms,
+    taps), each frame's taps remaps and normals timed as the best of ``repeats``."""
+    import zarr
+
+    g = zarr.open_group(f"{url}/{st.KEY}", mode="r")
+    rate = float(g.attrs["rate_hz"])
+    t = g["rgb"].shape[0]
+    wall = cpu = 0.0
+    total_taps = 0
+    for i in frames:
+        flow = np.asarray(g["flow_px"][min(i, t - 2)])
+        length = float(np.percentile(np.hypot(flow[..., 0], flow[..., 1]), 99)) * exposure_s * rate
+        taps = 1 + math.ceil(length / 0.5)
+        total_taps += taps
+        linear = to_linear(cv2.cvtColor(np.asarray(g["rgb"][i]), cv2.COLOR_RGB2GRAY), 2.2)
+        h, w = linear.shape
+        grid = np.stack(np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32)), -1)
+        sample_map = grid + np.float32(0.3) * flow * np.float32(exposure_s * rate)
+        dst = np.empty_like(linear)
+
+        def floor() -> None:
+            for _ in range(taps):
+                cv2.remap(linear, sample_map, None, cv2.INTER_LINEAR, dst=dst, borderMode=cv2.BORDER_REPLICATE)
+            np.random.default_rng(i).standard_normal((h, w), dtype=np.float32)
+
+        floor()
+        best_wall = best_cpu = math.inf
+        for _ in range(repeats):
+            t0, c0 = time.perf_counter(), time.thread_time()
+            floor()
+            best_wall = min(best_wall, time.perf_counter() - t0)
+            best_cpu = min(best_cpu, time.thread_time() - c0)
+        wall += best_wall * 1e3
+        cpu += best_cpu * 1e3
+    return wall, cpu, total_taps
+
+
+def whole_stage(args) -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = args.data or Path(tmp)
+        folder.mkdir(parents=True, exist_ok=True)
+        short, long = args.stage_frames
+        stores = {n: st.fixture_store(folder, n, args.stage_size) for n in (short, long)}
+        print(f"== whole stage: `vo-data augment STORE --regime all --exposure-ms {args.exposure_ms:g}`, "
+              f"fresh process, fixture stores of {short} and {long} frames (10 Hz) at {args.stage_size} px, "
+              f"best of {args.stage_repeat}, {st.load()} on {st.cpu_count()} cores")
+        runs = {n: st.run_cli(["augment", str(folder / f"work{n}.zarr"), "--regime", "all",
+                               "--exposure-ms", f"{args.exposure_ms:g}"],
+                              [(str(folder / f"work{n}.zarr"), stores[n])], args.stage_repeat)
+                for n in (short, long)}
+        p = st.per_item(runs[short], runs[long], long - short)
+        cv2.setNumThreads(1)
+        f_wall, f_cpu, taps = stage_floor(stores[long], range(short, long), args.exposure_ms / 1e3, args.repeats)
+        n = long - short
+        f_wall, f_cpu = f_wall / n, f_cpu / n
+        print(f"floor per source frame ({taps / n:.1f} taps x 1-channel float32 cv2.remap + standard normals, "
+              f"one thread, frames {short}..{long - 1}): wall {f_wall:.2f} ms, thread CPU {f_cpu:.2f} ms")
+        print(f"augment, all three streams: {p.wall_ms:6.1f} ms wall = {p.wall_ms / f_wall:4.2f}x floor "
+              f"(goal <= 3x), {p.cpu_ms:6.1f} ms CPU = {p.cpu_ms / f_cpu:4.2f}x | per source frame "
+              f"(runs {p.short.wall_s:.2f} / {p.long.wall_s:.2f} s wall, {p.short.cpu_s:.2f} / "
+              f"{p.long.cpu_s:.2f} s CPU)")
+        if args.scaling:
+            src = st.fixture_store(folder, args.scaling_frames, args.stage_size, trajectories=2)
+            work = str(folder / "work_scaling.zarr")
+            one, two = (st.run_cli(["augment", work, "--regime", "all", "--workers", str(k)], [(work, src)],
+                                   args.stage_repeat) for k in (1, 2))
+            print(f"2 trajectories x {args.scaling_frames} frames: 1 worker {one.wall_s:.2f} s, 2 workers "
+                  f"{two.wall_s:.2f} s wall: speed-up {one.wall_s / two.wall_s:.2f}x (CPU {one.cpu_s:.2f} / "
+                  f"{two.cpu_s:.2f} s; dask start-up included), {st.load()}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=640, help="frame side in pixels")
@@ -68,7 +155,22 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1,
                     help="OpenCV threads (1 = how the augment stage runs each worker; 0 = OpenCV default)")
     ap.add_argument("--repeats", type=int, default=10, help="timed repeats (median)")
+    ap.add_argument("--stage-size", type=int, default=640, help="frame side of the whole-stage stores")
+    ap.add_argument("--stage-frames", type=int, nargs=2, default=[4, 10], metavar=("SHORT", "LONG"),
+                    help="frames of the two whole-stage trajectories")
+    ap.add_argument("--stage-repeat", type=int, default=3, help="whole-stage runs per command (best of)")
+    ap.add_argument("--scaling", action="store_true", help="also time 2 trajectories with 1 and 2 workers")
+    ap.add_argument("--scaling-frames", type=int, default=10, help="frames per scaling trajectory")
+    ap.add_argument("--no-kernels", action="store_true", help="whole stage only")
+    ap.add_argument("--data", type=Path, default=None,
+                    help="folder for the generated stores (kept and reused; default: a temporary one)")
     args = ap.parse_args()
+    if not args.no_kernels:
+        kernels(args)
+    whole_stage(args)
+
+
+def kernels(args) -> None:
     if args.threads > 0:
         cv2.setNumThreads(args.threads)
 
@@ -96,7 +198,8 @@ def main() -> None:
 
             t_floor, t_core, t_full = _interleaved(
                 [floor, lambda: motion_blur_linear(linear, motion, interpolation=interp),
-                 lambda: motion_blur(img, motion, interpolation=interp)], args.repeats)
+                 lambda: (motion_blur_grey if img.ndim == 2 else motion_blur)(img, motion, interpolation=interp)],
+                args.repeats)
             print(f"blur {interp_name:6s} {name:4s}: {t_full:7.2f} ms/frame (linear-light core "
                   f"{t_core:6.2f}) | floor {n} x cv2.remap {t_floor:6.2f} ms | core/floor "
                   f"{t_core / t_floor:4.2f}x, with gamma {t_full / t_floor:4.2f}x (goal <= 1.5x)")

@@ -10,13 +10,19 @@ Prints
   frame gets a flow); one thread for both (the kernels are single-threaded: the stage runs in
   parallel over trajectories), as wall time and as the thread's CPU time (which other
   processes on a shared machine hardly disturb);
+- the whole stage as a user runs it, ``vo-data upsample IN OUT --rate-hz R`` in a fresh process on
+  stores of a 4- and a 10-frame 640 px fixture trajectory (decode, render, flow, compression,
+  writes): (long - short) / (extra output frames), wall and CPU (all threads of the process),
+  against the floor of the same run (goal <= 5x; see benchmarks/stage_timing.py);
+- with ``--scaling``: two trajectories with ``--workers 1`` and ``--workers 2`` (the figure the
+  64-worker projection in docs/upsample.md scales from);
 - peak memory of `vo_data.stages.upsample.upsample` on a 50- and a 200-frame trajectory, each in
   a fresh process (max RSS and tracemalloc peak; goal: the same for both).
 
 The frames timed are two fixture-scene views (ray-cast room with boxes: occlusions, depth edges)
 0.1 s apart on a fast stretch of the trajectory; the memory runs use an analytic slanted plane
 (cheap to make at any length).
-Run: .venv/bin/python benchmarks/bench_upsample.py [--size 640 --repeat 5 --mem-size 160]
+Run: .venv/bin/python benchmarks/bench_upsample.py [--size 640 --repeat 5 --mem-size 160 --scaling]
 Timings on a shared machine are noisy: compare ratios within one run.
 """
 
@@ -34,6 +40,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+import stage_timing as st
 
 
 CLOCK = time.perf_counter  # main() switches to time.thread_time for the one-thread figures
@@ -159,6 +167,29 @@ def measure_memory(frames: list[int], size: int) -> list[dict]:
     return rows
 
 
+def time_stage(folder: Path, size: int, frames: tuple[int, int], rates: list[float],
+               repeat: int) -> dict[float, st.PerItem]:
+    """Per output frame of `vo-data upsample` at each rate: (long - short) / extra output frames."""
+    from vo_data.render import output_timeline
+
+    stores = {n: st.fixture_store(folder, n, size) for n in frames}
+    res = {}
+    for rate in rates:
+        counts = {n: len(output_timeline(np.arange(n) / 10.0, rate)[0]) for n in frames}
+        runs = {n: st.run_cli(["upsample", stores[n], str(folder / f"out{n}.zarr"), "--rate-hz", f"{rate:g}"],
+                              [(str(folder / f"out{n}.zarr"), None)], repeat) for n in frames}
+        res[rate] = st.per_item(runs[frames[0]], runs[frames[1]], counts[frames[1]] - counts[frames[0]])
+    return res
+
+
+def time_scaling(folder: Path, size: int, frames: int, repeat: int) -> tuple[st.Run, st.Run]:
+    """`vo-data upsample --rate-hz 40` of a two-trajectory store with 1 and with 2 workers."""
+    src = st.fixture_store(folder, frames, size, trajectories=2)
+    out = str(folder / "out_scaling.zarr")
+    return tuple(st.run_cli(["upsample", src, out, "--rate-hz", "40", "--workers", str(k)], [(out, None)],
+                            repeat) for k in (1, 2))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=640, help="image size of the timed frames (px)")
@@ -166,6 +197,15 @@ def main() -> None:
     ap.add_argument("--t0", type=float, default=7.8, help="fixture time of the first source frame (s)")
     ap.add_argument("--mem-size", type=int, default=160, help="image size of the memory runs (px)")
     ap.add_argument("--mem-frames", type=int, nargs="+", default=[50, 200], help="source frames")
+    ap.add_argument("--stage-frames", type=int, nargs=2, default=[4, 10], metavar=("SHORT", "LONG"),
+                    help="source frames of the two whole-stage trajectories")
+    ap.add_argument("--rates", type=float, nargs="+", default=[40.0, 20.0], help="whole-stage output rates")
+    ap.add_argument("--stage-repeat", type=int, default=3, help="whole-stage runs per command (best of)")
+    ap.add_argument("--scaling", action="store_true", help="also time 2 trajectories with 1 and 2 workers")
+    ap.add_argument("--scaling-frames", type=int, default=10, help="source frames per scaling trajectory")
+    ap.add_argument("--no-memory", action="store_true", help="skip the peak-memory runs")
+    ap.add_argument("--data", type=Path, default=None,
+                    help="folder for the generated stores (kept and reused; default: a temporary one)")
     ap.add_argument("--child", nargs=2, metavar=("SRC", "OUT"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -192,12 +232,36 @@ def main() -> None:
               f"floor (goal <= 5x)")
         print(f"per output frame at 40 Hz (3/4 drawn)  {per_out_40:7.2f} ms  = {per_out_40 / r['floor_ms']:.2f}x floor")
     print(f"holes {r['holes_pct']:.3f} % of the pixels of the interpolated frames")
+    floor_cpu = r["floor_ms"]  # the last pass above measured thread CPU time
+    CLOCK = time.perf_counter
+    floor_wall = time_renderer(args.size, args.repeat, args.t0)["floor_ms"]
 
-    print(f"== peak memory of `upsample` to 40 Hz, {args.mem_size}x{args.mem_size}, fresh process each")
-    for row in measure_memory(args.mem_frames, args.mem_size):
-        print(f"{row['frames_in']:5d} source -> {row['frames_out']:5d} output frames: max RSS "
-              f"{row['max_rss_mb']:7.1f} MB, tracemalloc peak {row['tracemalloc_peak_mb']:6.2f} MB, "
-              f"{row['wall_s']:.1f} s ({row['wall_s'] / row['frames_out'] * 1e3:.1f} ms/frame incl. I/O)")
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = args.data or Path(tmp)
+        folder.mkdir(parents=True, exist_ok=True)
+        short, long = args.stage_frames
+        print(f"== whole stage: `vo-data upsample IN OUT --rate-hz R`, fresh process, fixture stores of "
+              f"{short} and {long} source frames at {args.size} px, best of {args.stage_repeat}, "
+              f"{st.load()} on {st.cpu_count()} cores")
+        print(f"floor per output frame (2 RGB + 1 float32 cv2.remap, one thread): wall {floor_wall:.2f} ms, "
+              f"thread CPU {floor_cpu:.2f} ms")
+        for rate, p in time_stage(folder, args.size, (short, long), args.rates, args.stage_repeat).items():
+            print(f"{rate:4g} Hz: {p.wall_ms:6.1f} ms wall = {p.wall_ms / floor_wall:4.2f}x floor (goal <= 5x), "
+                  f"{p.cpu_ms:6.1f} ms CPU = {p.cpu_ms / floor_cpu:4.2f}x | per output frame over "
+                  f"{p.extra} extra frames (runs {p.short.wall_s:.2f} / {p.long.wall_s:.2f} s wall, "
+                  f"{p.short.cpu_s:.2f} / {p.long.cpu_s:.2f} s CPU)")
+        if args.scaling:
+            one, two = time_scaling(folder, args.size, args.scaling_frames, args.stage_repeat)
+            print(f"2 trajectories x {args.scaling_frames} frames to 40 Hz: 1 worker {one.wall_s:.2f} s, "
+                  f"2 workers {two.wall_s:.2f} s wall: speed-up {one.wall_s / two.wall_s:.2f}x "
+                  f"(CPU {one.cpu_s:.2f} / {two.cpu_s:.2f} s; dask start-up included), {st.load()}")
+
+    if not args.no_memory:
+        print(f"== peak memory of `upsample` to 40 Hz, {args.mem_size}x{args.mem_size}, fresh process each")
+        for row in measure_memory(args.mem_frames, args.mem_size):
+            print(f"{row['frames_in']:5d} source -> {row['frames_out']:5d} output frames: max RSS "
+                  f"{row['max_rss_mb']:7.1f} MB, tracemalloc peak {row['tracemalloc_peak_mb']:6.2f} MB, "
+                  f"{row['wall_s']:.1f} s ({row['wall_s'] / row['frames_out'] * 1e3:.1f} ms/frame incl. I/O)")
 
 
 if __name__ == "__main__":

@@ -33,7 +33,7 @@ from vo_data.errors import expect
 MAX_TAP_SPACING_PX = 0.5
 
 #: Fixed-point iterations and convergence tolerance (px) of the backward half's flow inversion.
-INVERT_ITERATIONS = 2
+INVERT_ITERATIONS = 1
 INVERT_TOL_PX = 0.25
 
 #: Working set per OpenCV thread that keeps one band of the blur in a core's L2 cache, bytes.

@@ -26,7 +26,7 @@ from numba import njit
 OK, NO_DEPTH, OUT_OF_VIEW, OCCLUDED = 0, 1, 2, 3
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def splat_depth(depths, h, w, fx, fy, cx, cy, Rs, ts, zbufs):
     """Forward-splat source depths into a target view, nearest z per target pixel.
 
@@ -65,7 +65,7 @@ def splat_depth(depths, h, w, fx, fy, cx, cy, Rs, ts, zbufs):
                     zbufs[s, k] = zrow[u]
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def merge_close_cracks(zbufs, h, w, rel_tol, min_count, out):
     """Minimum over sources, then close cracks: (S, H*W) float32 -> out (H,W) float32.
 
@@ -96,7 +96,7 @@ def merge_close_cracks(zbufs, h, w, rel_tol, min_count, out):
             out[v, u] = acc / n if n >= min_count else d
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def warp_points(pu, pv, pd, n, depth_src, h, w, fx, fy, cx, cy, R, t, rel_tol, edge_rel,
                 status, z_out, u_out, v_out, scratch, idx):
     """Test ``n`` (pixel, candidate depth) pairs of the target against one source.
@@ -199,7 +199,7 @@ def warp_points(pu, pv, pd, n, depth_src, h, w, fx, fy, cx, cy, R, t, rel_tol, e
             status[i] = OCCLUDED
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def backward_warp(depth_tgt, depth_src, h, w, fx, fy, cx, cy, R, t, rel_tol, edge_rel,
                   map_x, map_y, depth_out, valid):
     """Warp one source into the target view at the target depth (see :func:`warp_points`).
@@ -272,7 +272,7 @@ def backward_warp(depth_tgt, depth_src, h, w, fx, fy, cx, cy, R, t, rel_tol, edg
             depth_out[v, u] = zr[u] if ok else 0.0
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def blend(rgb0, rgb1, valid0, valid1, depth0, depth1, alpha, rel_tol, rgb_out, depth_out,
           valid_out):
     """Blend two warped sources with weights ``1-alpha`` and ``alpha`` where each is valid.
@@ -311,7 +311,7 @@ def blend(rgb0, rgb1, valid0, valid1, depth0, depth1, alpha, rel_tol, rgb_out, d
             rgb_out[v, k + 2] = np.uint8(p * rgb0[v, k + 2] + q * rgb1[v, k + 2] + 0.5)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def fill_holes(rgb, depth, valid):
     """Onion-peel fill where ``valid`` is False: RGB mean, depth maximum of filled neighbours.
 
@@ -383,7 +383,7 @@ def fill_holes(rgb, depth, valid):
     return passes
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def rigid_flow(depth0, h, w, fx, fy, cx, cy, R, t, depth1, has_depth1, rel_tol, flow, mask):
     """Compiled ``vo_data.geometry.rigid_flow`` (same formula, tests and codes).
 

@@ -210,6 +210,7 @@ def augment_trajectory(task: AugmentTask, progress: Callable[[int], None] | None
     """
     if task.single_thread:
         cv2.setNumThreads(1)
+    store.single_threaded_codecs()
     try:
         group = complete_group(task.store_url, task.key, "r+")
         t = int(group["rgb"].shape[0])

@@ -8,7 +8,8 @@ source store and trajectory (``source``, ``source_store``, ``source_trajectory``
 ``source_rate_hz``), and ``stages`` = the source's stages followed by this one with its config.
 
 Streaming: the renderer holds two source frames; the reader keeps at most two source chunks
-decoded and the writer one output chunk, so memory is bounded whatever T is. Output blocks are
+decoded and the writer two output blocks (one filling, one being compressed and written by a
+writer thread while the next renders), so memory is bounded whatever T is. Output blocks are
 written as whole chunks (the source's chunk length).
 
 Resumable and idempotent, like convert: a group is created incomplete, written front to back and
@@ -30,8 +31,8 @@ from vo_data.config import check_range, config_to_dict
 from vo_data.errors import UserError
 from vo_data.render import RenderConfig
 from vo_data.parallel import runs_serially
-from vo_data.stages.runner import (FAILED, SKIPPED, Outcome, StageReport, complete_group, finished_frames,
-                                   resolve_url, run_stage)
+from vo_data.stages.runner import (FAILED, SKIPPED, BlockWriter, Outcome, StageReport, complete_group,
+                                   finished_frames, resolve_url, run_stage)
 
 STAGE = "upsample"
 DONE = "upsampled"
@@ -90,24 +91,25 @@ class _ChunkReader:
         return self.blocks[c][i - c * self.chunk]
 
 
-class _ChunkWriter:
-    """Collects frames of one array and writes each whole chunk as soon as it is full."""
+class _BlockBuffers:
+    """Output buffers of one block of ``chunk`` frames: the frame arrays' chunk j and the flow
+    arrays' chunk j (flow k, k -> k+1, is known once frame k+1 is rendered)."""
 
-    def __init__(self, arr) -> None:
-        self.arr = arr
-        self.chunk = int(arr.chunks[0])
-        self.n = int(arr.shape[0])
-        self.start = 0
-        self.buf = np.empty((min(self.chunk, max(self.n, 1)),) + tuple(arr.shape[1:]), arr.dtype)
-        self.fill = 0
+    FRAME_ARRAYS = ("rgb", "depth_m", "valid")
+    FLOW_ARRAYS = ("flow_px", "flow_mask")
 
-    def put(self, frame: np.ndarray) -> None:
-        self.buf[self.fill] = frame
-        self.fill += 1
-        if self.fill == self.chunk or self.start + self.fill == self.n:
-            store.write_frames(self.arr, self.start, self.buf[:self.fill])
-            self.start += self.fill
-            self.fill = 0
+    def __init__(self, group, chunk: int) -> None:
+        self.bufs = {name: np.empty((chunk,) + tuple(group[name].shape[1:]), group[name].dtype)
+                     for name in self.FRAME_ARRAYS + self.FLOW_ARRAYS}
+
+    def write(self, out: dict, start: int, frames: int, flows: int) -> int:
+        """Write the first ``frames`` frames and ``flows`` flows at ``start``; returns ``frames``."""
+        for name in self.FRAME_ARRAYS:
+            store.write_frames(out[name], start, self.bufs[name][:frames])
+        if flows > 0:
+            for name in self.FLOW_ARRAYS:
+                store.write_frames(out[name], start, self.bufs[name][:flows])
+        return frames
 
 
 def source_rate(group, where: str) -> float:
@@ -135,6 +137,7 @@ def upsample_trajectory(task: UpsampleTask, progress: Callable[[int], None] | No
         import cv2
 
         cv2.setNumThreads(1)
+    store.single_threaded_codecs()
     try:
         src = complete_group(task.in_url, task.key, "r", what="source trajectory")
         where = f"{task.in_url}/{task.key}"
@@ -176,18 +179,30 @@ def _write(src, out_root, task: UpsampleTask, progress: Callable[[int], None] | 
 
     rgb_in, depth_in = _ChunkReader(src["rgb"]), _ChunkReader(src["depth_m"])
     flow_in, mask_in = _ChunkReader(src["flow_px"]), _ChunkReader(src["flow_mask"])
-    out = {name: _ChunkWriter(group[name]) for name in ("rgb", "depth_m", "valid", "flow_px", "flow_mask")}
+    out = {name: group[name] for name in _BlockBuffers.FRAME_ARRAYS + _BlockBuffers.FLOW_ARRAYS}
     frames = render_sequence(lambda i: (rgb_in(i), depth_in(i)), lambda i: (flow_in(i), mask_in(i)),
                              stamp_src, T_src, K, cfg.rate_hz, cfg.render)
-    for f in frames:
-        out["rgb"].put(f.rgb)
-        out["depth_m"].put(f.depth_m)
-        out["valid"].put(f.valid)
-        if f.flow_px is not None:
-            out["flow_px"].put(f.flow_px)
-            out["flow_mask"].put(f.flow_mask)
-        if progress is not None:
-            progress(1)
+    # Block j (frames and flows j*c .. j*c+c-1) is complete when frame (j+1)*c arrives with the
+    # flow into it; a writer thread then compresses it while the next block renders. Two sets of
+    # buffers in turn: BlockWriter.submit waits for block j-1's write, whose buffers block j+1 fills.
+    c = int(group["rgb"].chunks[0])
+    sets = [_BlockBuffers(group, c) for _ in range(min(2, -(-t // c)))]
+    with BlockWriter("upsample-write", progress) as writer:
+        for f in frames:
+            k = f.index
+            if f.flow_px is not None:
+                b = sets[((k - 1) // c) % len(sets)].bufs
+                b["flow_px"][(k - 1) % c] = f.flow_px
+                b["flow_mask"][(k - 1) % c] = f.flow_mask
+            if k > 0 and k % c == 0:
+                writer.submit(sets[(k // c - 1) % len(sets)].write, out, k - c, c, c)
+            b = sets[(k // c) % len(sets)].bufs
+            b["rgb"][k % c] = f.rgb
+            b["depth_m"][k % c] = f.depth_m
+            b["valid"][k % c] = f.valid
+        if t > 0:
+            start = (t - 1) // c * c
+            writer.submit(sets[(start // c) % len(sets)].write, out, start, t - start, t - 1 - start)
     store.append_stage(group, STAGE, stage_config(cfg), __version__)
     store.mark_complete(group)
     return t
