@@ -19,7 +19,7 @@ from conftest import run_vo_data, sigkill_when
 from vo_data import geometry as g
 from vo_data import hdf5, store
 from vo_data.stages.export import ExportConfig, export
-from vo_data.stages.import_h5 import ImportConfig, import_h5
+from vo_data.stages.import_h5 import import_h5
 from vo_data.stages.upsample import UpsampleConfig, upsample
 
 VO_DATA = str(Path(sys.executable).with_name("vo-data"))
