@@ -12,7 +12,17 @@ in each frame). A third fits the paper's runtime model to the measured CPU time 
 at random parameter settings and reports R^2 on held-out settings. Peak memory: tracemalloc
 peak of one pass of each, and the process max RSS.
 
+The runtime-model figure (issue 13): for each image size (``--model-sizes``), parameter setting
+(``--model-params``) and scene, the measured process CPU time of every tracked update (the
+fastest of ``--repeats`` passes) divided by the paper's Table II estimate for that update's own
+counts (``runtime_model.step_runtime_ms``: n_klt, patch size, n_ransac, N_ransac; the default
+coefficients, a C++ OpenVINS frontend on a Ryzen 9 9950X3D); the table gives the median and the
+10-90 % range of that ratio over updates, goal <= 1.5 at 640 px. Scenes: the fixture box room
+``vo-data synth`` writes (seed 1, DemoTest trajectory 0, the demo's test scene) at 20 Hz in the
+three regimes, made by the augment stage's own ``augment_frames``, and the texture mosaic above.
+
     .venv/bin/python benchmarks/bench_frontend.py [--frames 40] [--size 640] [--repeats 5]
+        [--model-sizes 320,640] [--model-params 20:15:2,40:7:1,10:31:3] [--model-only]
 """
 
 from __future__ import annotations
@@ -212,6 +222,71 @@ def runtime_model_fit(frames, cfg, K, settings: int, seed: int = 0) -> str:
             f"median relative error {100 * rel:.0f} %")
 
 
+def room_frames(n: int, size: int, rate_hz: float = 20.0, seed: int = 1,
+                env: str = "DemoTest") -> tuple[dict[str, list[np.ndarray]], np.ndarray]:
+    """n frames of fixture trajectory 0 at ``rate_hz``, per regime, and the camera matrix."""
+    from vo_data.stages.augment import AugmentConfig, augment_frames
+    from vo_data.synth import fixture
+
+    fx = fixture(seed, env, 0, size=size)
+    poses = [fx.pose_at(i / rate_hz) for i in range(n)]
+    views = [fx.render(pose) for pose in poses]
+    flows = [fx.flow(poses[i], poses[i + 1], views[i][1], views[i + 1][1]) for i in range(n - 1)]
+    out = augment_frames(np.stack([v[0] for v in views]), np.stack([f[0] for f in flows]),
+                         np.stack([f[1] for f in flows]), 0, range(n), n, rate_hz,
+                         f"{env}/Data_easy/P000", AugmentConfig())
+    return {r.value: list(a) for r, a in out.items()}, fx.K
+
+
+def model_ratios(frames, cfg, K, p, repeats: int) -> dict[str, float]:
+    """Per tracked update: fastest-of-``repeats`` CPU time / Table II estimate for its counts."""
+    from vo_rl import runtime_model as rm
+
+    model_cfg = rm.RuntimeModelConfig()
+    cpu = np.full(len(frames), np.inf)
+    model = np.zeros(len(frames))
+    tracked = np.zeros(len(frames), bool)
+    n_klt = np.zeros(len(frames))
+    for _ in range(repeats):
+        fe = KLTFrontend(cfg, K)
+        for i, f in enumerate(frames):
+            c = time.process_time()
+            r = fe.update(f, p)
+            cpu[i] = min(cpu[i], time.process_time() - c)
+            model[i] = rm.step_runtime_ms(model_cfg, r.n_klt, p.patch_size, r.n_ransac, r.N_ransac)
+            tracked[i] = not r.detected_on_current
+            n_klt[i] = r.n_klt
+    ratio = 1e3 * cpu[tracked] / model[tracked]
+    return dict(cpu_ms=1e3 * float(np.median(cpu[tracked])), model_ms=float(np.median(model[tracked])),
+                ratio=float(np.median(ratio)), p10=float(np.percentile(ratio, 10)),
+                p90=float(np.percentile(ratio, 90)), n_klt=float(np.mean(n_klt[tracked])),
+                updates=int(tracked.sum()))
+
+
+def runtime_model_table(args, cfg: FrontendConfig) -> None:
+    """Print the measured / modelled ratio by size, parameter setting and scene (see docstring)."""
+    settings = []
+    for item in args.model_params.split(","):
+        ft, ps, rp = item.split(":")
+        settings.append(FrontendParams(int(ft), int(ps), float(rp)))
+    print(f"measured CPU time / Table II runtime model, per tracked update "
+          f"(fastest of {args.repeats} passes; median [10-90 %]); goal <= 1.5 at 640 px")
+    print(f"{'size':>5s} {'scene':11s} {'fast:patch:rho':>14s} {'n_klt':>6s} {'cpu ms':>7s} "
+          f"{'model ms':>8s} {'ratio':>6s} {'[10-90 %]':>11s}")
+    for size in (int(v) for v in args.model_sizes.split(",")):
+        scenes, K = room_frames(args.frames, size)
+        f, c = size / 2, (size - 1) / 2
+        scenes["mosaic"] = make_frames(args.frames, size)
+        for name, frames in scenes.items():
+            k = K if name != "mosaic" else np.array([[f, 0, c], [0, f, c], [0, 0, 1]])
+            model_ratios(frames[:3], cfg, k, settings[0], 1)  # numba compile / cache load
+            for p in settings:
+                r = model_ratios(frames, cfg, k, p, args.repeats)
+                print(f"{size:5d} {name:11s} {p.fast_threshold:>5d}:{p.patch_size}:{p.ransac_px:<4g} "
+                      f"{r['n_klt']:6.0f} {r['cpu_ms']:7.3f} {r['model_ms']:8.3f} {r['ratio']:6.2f} "
+                      f"[{r['p10']:.2f}-{r['p90']:.2f}]")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=40)
@@ -226,13 +301,23 @@ def main() -> None:
                     help="cv2.setNumThreads for both (our kernels are single-threaded); 0 = OpenCV default")
     ap.add_argument("--fit-settings", type=int, default=16,
                     help="random parameter settings for the runtime-model R^2 (0: skip)")
+    ap.add_argument("--model-sizes", default="320,640",
+                    help="image sizes (px, comma-separated) of the measured / modelled table")
+    ap.add_argument("--model-params", default="20:15:2,40:7:1,10:31:3",
+                    help="fast_threshold:patch_size:ransac_px settings of that table")
+    ap.add_argument("--model-only", action="store_true",
+                    help="print only the measured / modelled table")
     args = ap.parse_args()
     if args.cv_threads > 0:
         cv2.setNumThreads(args.cv_threads)
+    cfg = FrontendConfig(num_pts=args.num_pts)
+    runtime_model_table(args, cfg)
+    if args.model_only:
+        print(f"process max RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
+        return
     frames = make_frames(args.frames, args.size)
     f, c = args.size / 2, (args.size - 1) / 2
     K = np.array([[f, 0, c], [0, f, c], [0, 0, 1]])
-    cfg = FrontendConfig(num_pts=args.num_pts)
     p = FrontendParams(args.fast_threshold, args.patch_size, args.ransac_px)
 
     run_ours(frames[:3], cfg, K, p)  # numba compile / cache load

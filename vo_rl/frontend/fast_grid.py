@@ -68,6 +68,40 @@ def _prune_existing(pts, width, height, edge, min_px_dist, grid_x, grid_y, keep,
             mask[y - d:y + d + 1, x - d:x + d + 1] = 255
 
 
+@njit(cache=True, nogil=True)
+def _select_cells(xy, resp, bounds, origins, k, mask, out):
+    """Step 4 after FAST: per cell (kps ``bounds[c]:bounds[c+1]``, crop coords) the ``k``
+    strongest (stable: ties keep OpenCV's raster order), shifted to image px, kept where
+    ``mask <= 127``; written to ``out`` in cell order, returns how many."""
+    n = 0
+    for c in range(bounds.shape[0] - 1):
+        lo = bounds[c]
+        hi = bounds[c + 1]
+        order = np.argsort(-resp[lo:hi], kind="mergesort")
+        for j in range(min(k, hi - lo)):
+            i = lo + order[j]
+            x = xy[i, 0] + origins[c, 0]
+            y = xy[i, 1] + origins[c, 1]
+            if mask[int(y), int(x)] <= 127:
+                out[n, 0] = x
+                out[n, 1] = y
+                n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def _accept(corners, d, occ):
+    """Step 5b: accept corners in order unless their occupancy cell is taken (marks it)."""
+    accepted = np.zeros(corners.shape[0], np.bool_)
+    for i in range(corners.shape[0]):
+        xc = int(corners[i, 0] / d)  # truncation toward zero, OpenVINS's (int) cast
+        yc = int(corners[i, 1] / d)
+        if 0 <= xc < occ.shape[1] and 0 <= yc < occ.shape[0] and not occ[yc, xc]:
+            occ[yc, xc] = True
+            accepted[i] = True
+    return accepted
+
+
 @dataclass(frozen=True)
 class GridCounts:
     """Derived OpenVINS grid constants for one config."""
@@ -118,24 +152,27 @@ class GridDetector:
         h, w = image.shape
         sx, sy = w // self.cfg.grid_x, h // self.cfg.grid_y
         self._fast.setThreshold(int(threshold))
-        k = self.counts.per_cell
-        out = []
+        kps_all: list = []
+        bounds = [0]
+        origins = []
         for cx, cy in cells:
             x0, y0 = cx * sx, cy * sy
             if x0 + sx > w or y0 + sy > h:
                 continue
             kps = self._fast.detect(image[y0:y0 + sy, x0:x0 + sx])
-            if not kps:
-                continue
-            resp = np.fromiter((kp.response for kp in kps), np.float32, len(kps))
-            order = np.argsort(-resp, kind="stable")[:k]
-            xy = cv2.KeyPoint_convert(kps)[order] + np.float32([x0, y0])
-            xi, yi = xy[:, 0].astype(np.int64), xy[:, 1].astype(np.int64)
-            ok = mask[yi, xi] <= 127
-            out.append(xy[ok])
-        if not out:
+            if kps:
+                kps_all.extend(kps)
+                bounds.append(len(kps_all))
+                origins.append((x0, y0))
+        if not kps_all:
             return np.zeros((0, 2), np.float32)
-        return np.ascontiguousarray(np.concatenate(out), dtype=np.float32)
+        # one conversion for all cells; the per-cell ranking and mask test run in numba
+        xy = cv2.KeyPoint_convert(kps_all).reshape(-1, 2)
+        resp = np.array([kp.response for kp in kps_all], np.float32)
+        out = np.empty((len(kps_all), 2), np.float32)
+        n = _select_cells(xy, resp, np.array(bounds, np.int64), np.array(origins, np.float32),
+                          self.counts.per_cell, mask, out)
+        return out[:n]
 
     def refine(self, image: np.ndarray, corners: np.ndarray) -> np.ndarray:
         """Step 5a: ``cv2.cornerSubPix`` of (M, 2) corners."""
@@ -162,12 +199,5 @@ class GridDetector:
         if not cells:
             return keep, np.zeros((0, 2), np.float32)
         corners = self.refine(image, self.detect_cells(image, mask, cells, threshold))
-        d = np.float32(self.cfg.min_px_dist)
-        # int() truncates toward zero like OpenVINS's (int) cast
-        accepted = np.zeros(corners.shape[0], bool)
-        for i in range(corners.shape[0]):
-            xc, yc = int(corners[i, 0] / d), int(corners[i, 1] / d)
-            if 0 <= xc < occ.shape[1] and 0 <= yc < occ.shape[0] and not occ[yc, xc]:
-                occ[yc, xc] = True
-                accepted[i] = True
+        accepted = _accept(corners, np.float32(self.cfg.min_px_dist), occ)
         return keep, corners[accepted]

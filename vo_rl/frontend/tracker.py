@@ -9,10 +9,12 @@ Usage::
 
 One ``update(gray_t, params)`` (OpenVINS TrackKLT::feed_monocular, monocular, no mask):
 
-1. ``equalise``: histogram equalisation (``config.histogram``).
+1. ``equalise``: histogram equalisation (``config.histogram``); for ``HISTOGRAM`` only
+   ``cv2.equalizeHist``'s table is made here (``pyramid.equalize_lut``) and applied as level 0
+   is written in step 2, so the section times differ from a separate equalisation pass.
 2. ``pyramid``: padded pyramid and Scharr gradients of the equalised frame
    (``config.pyr_levels`` as OpenCV maxLevel); kept for the next update, so every frame's
-   pyramid is built once.
+   pyramid is built once. Its level 0 is the equalised frame detection runs on.
 3. If there are no live tracks (first update, after ``reset()``, or after every track was
    lost): ``detect`` on the *current* frame (grid FAST, see ``fast_grid``); the detections
    become live tracks born at this update, nothing is tracked, counters are 0.
@@ -71,14 +73,48 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+from numba import njit
 
 from vo_rl.frontend.config import FrontendConfig, FrontendParams, HistogramMethod
 from vo_rl.frontend.fast_grid import GridDetector
 from vo_rl.frontend.klt import track_klt
-from vo_rl.frontend.pyramid import Pyramid, build_pyramid, levels_for_window
+from vo_rl.frontend.pyramid import Pyramid, build_pyramid, equalize_lut, levels_for_window
 from vo_rl.frontend.ransac import ransac_fundamental
 
 SECTIONS = ("equalise", "pyramid", "detect", "klt", "ransac", "total")
+
+
+@njit(cache=True, nogil=True)
+def _normalise(pts, fx, fy, cx, cy):
+    """(N, 2) px -> normalised image coordinates, float32 (what OpenCV RANSAC uses); the
+    arithmetic is float64, rounded once, as numpy's ``((x - cx) / fx).astype(float32)``."""
+    out = np.empty(pts.shape, np.float32)
+    for i in range(pts.shape[0]):
+        out[i, 0] = np.float32((np.float64(pts[i, 0]) - cx) / fx)
+        out[i, 1] = np.float32((np.float64(pts[i, 1]) - cy) / fy)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _survivors(p1, status, inlier, w, h):
+    """Step 4d: (alive (N,) bool, lost to KLT, to RANSAC, to the border); a point failing several
+    tests counts under the first of KLT, RANSAC, border."""
+    n = p1.shape[0]
+    alive = np.zeros(n, np.bool_)
+    lost_klt = lost_ransac = lost_border = 0
+    for i in range(n):
+        x = p1[i, 0]
+        y = p1[i, 1]
+        inside = x >= 0 and y >= 0 and np.int64(x) < w and np.int64(y) < h
+        if not status[i]:
+            lost_klt += 1
+        elif not inlier[i]:
+            lost_ransac += 1
+        elif not inside:
+            lost_border += 1
+        else:
+            alive[i] = True
+    return alive, lost_klt, lost_ransac, lost_border
 
 
 @dataclass(frozen=True)
@@ -137,6 +173,7 @@ class KLTFrontend:
         self._ids = np.zeros(0, np.int64)
         self._birth = np.zeros(0, np.int64)
         self._shape: tuple[int, int] | None = None
+        self._levels: dict[int, int] = {}  # KLT levels per window, for this frame size
 
     @property
     def n_live(self) -> int:
@@ -173,11 +210,15 @@ class KLTFrontend:
         h, w = gray.shape
 
         t = time.perf_counter()
-        eq = self._equalise(gray)
+        if cfg.histogram is HistogramMethod.HISTOGRAM:
+            src, lut = gray, equalize_lut(gray)  # applied while level 0 is written
+        else:
+            src, lut = self._equalise(gray), None
         times["equalise"] = time.perf_counter() - t
 
         t = time.perf_counter()
-        pyr = build_pyramid(eq, cfg.pyr_levels, out=self._spare_pyr)
+        pyr = build_pyramid(src, cfg.pyr_levels, out=self._spare_pyr, lut=lut)
+        eq = pyr.level(0)
         times["pyramid"] = time.perf_counter() - t
 
         n_klt = n_ransac = N_ransac = 0
@@ -207,7 +248,10 @@ class KLTFrontend:
 
             t = time.perf_counter()
             win = params.patch_size
-            klt_levels = min(levels_for_window(w, h, win, cfg.pyr_levels), pyr.n_levels - 1)
+            klt_levels = self._levels.get(win)
+            if klt_levels is None:
+                klt_levels = min(levels_for_window(w, h, win, cfg.pyr_levels), pyr.n_levels - 1)
+                self._levels[win] = klt_levels
             p1, status, iters = track_klt(self._prev_pyr, pyr, p0, None, win, klt_levels,
                                           cfg.klt_max_iter, cfg.klt_eps, cfg.klt_min_eig)
             n_klt = int(iters.sum(dtype=np.int64))
@@ -216,8 +260,8 @@ class KLTFrontend:
             t = time.perf_counter()
             inlier = np.ones(n_features, bool)
             if n_features >= cfg.ransac_min_points:
-                n0 = self._normalise(p0)
-                n1 = self._normalise(p1)
+                n0 = _normalise(p0, self._fx, self._fy, self._cx, self._cy)
+                n1 = _normalise(p1, self._fx, self._fy, self._cx, self._cy)
                 thr = params.ransac_px / max(self._fx, self._fy)
                 res = ransac_fundamental(n0, n1, thr, cfg.ransac_confidence,
                                          cfg.ransac_max_iter, cfg.ransac_seed)
@@ -226,12 +270,7 @@ class KLTFrontend:
                 N_ransac = n_features
             times["ransac"] = time.perf_counter() - t
 
-            inside = ((p1[:, 0] >= 0) & (p1[:, 1] >= 0)
-                      & (p1[:, 0].astype(np.int64) < w) & (p1[:, 1].astype(np.int64) < h))
-            alive = status & inlier & inside
-            lost_klt = int((~status).sum())
-            lost_ransac = int((status & ~inlier).sum())
-            lost_border = int((status & inlier & ~inside).sum())
+            alive, lost_klt, lost_ransac, lost_border = _survivors(p1, status, inlier, w, h)
             ids, pts, birth, prev_pts = ids0[alive], p1[alive], birth0[alive], p0[alive]
             n_tracked = int(ids.shape[0])
             on_current = False
@@ -247,10 +286,3 @@ class KLTFrontend:
             n_lost_klt=lost_klt, n_lost_ransac=lost_ransac, n_lost_border=lost_border,
             klt_levels=klt_levels, detected_on_current=on_current, timings_s=times,
             params=params, frame_index=self._frame)
-
-    def _normalise(self, pts: np.ndarray) -> np.ndarray:
-        """(N, 2) px -> normalised image coordinates, float32 (what OpenCV RANSAC uses)."""
-        out = np.empty(pts.shape, np.float64)
-        out[:, 0] = (pts[:, 0] - self._cx) / self._fx
-        out[:, 1] = (pts[:, 1] - self._cy) / self._fy
-        return out.astype(np.float32)
