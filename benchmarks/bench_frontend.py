@@ -240,7 +240,7 @@ def room_frames(n: int, size: int, rate_hz: float = 20.0, seed: int = 1,
 
 def model_ratios(frames, cfg, K, p, repeats: int) -> dict[str, float]:
     """Per tracked update: fastest-of-``repeats`` CPU time / Table II estimate for its counts."""
-    from vo_rl import runtime_model as rm
+    from vo_rl.scoring import runtime_model as rm
 
     model_cfg = rm.RuntimeModelConfig()
     cpu = np.full(len(frames), np.inf)
