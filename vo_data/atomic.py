@@ -20,8 +20,6 @@ from typing import Any, Iterator
 
 import yaml
 
-from vo_data.errors import UserError
-
 
 def _fsync_dir(folder: Path) -> None:
     try:
@@ -83,35 +81,3 @@ def write_yaml(path: str | Path, obj: Any, *, sort_keys: bool = False) -> Path:
     """Write ``yaml.safe_dump(obj)`` to ``path`` atomically; returns ``path``."""
     return write_text(path, yaml.safe_dump(obj, sort_keys=sort_keys))
 
-
-def check_output(path: str | Path, kind: str, what: str = "") -> Path:
-    """Refuse, before any compute, an output that could not be written; returns ``path``.
-
-    Args:
-        path: the output file or directory (need not exist yet).
-        kind: ``"file"`` or ``"dir"``.
-        what: how the user named it (``--out``, ``--json``), for the message.
-
-    Raises:
-        UserError: ``path`` (or the nearest existing folder above it) is of the wrong kind, or
-            that folder is not writable.
-    """
-    p = Path(path)
-    name = f"{what} {p}" if what else str(p)
-    if p.exists():
-        if kind == "dir" and not p.is_dir():
-            raise UserError(f"{name}: is a file; expected a directory (or a path that does not exist)")
-        if kind == "file" and p.is_dir():
-            raise UserError(f"{name}: is a directory; expected a file path")
-        if not os.access(p if p.is_dir() else p.parent, os.W_OK | os.X_OK) or (
-                p.is_file() and not os.access(p, os.W_OK)):
-            raise UserError(f"{name}: not writable; expected a path this user may write")
-        return p
-    above = p.parent
-    while not above.exists() and above != above.parent:
-        above = above.parent
-    if not above.is_dir():
-        raise UserError(f"{name}: {above} is a file; expected a directory there")
-    if not os.access(above, os.W_OK | os.X_OK):
-        raise UserError(f"{name}: cannot create it, {above} is not writable; expected a writable folder")
-    return p

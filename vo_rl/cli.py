@@ -112,11 +112,10 @@ def calibrate_runtime(
     from rich.console import Console
 
     from vo_data.config import check_choice
+    from vo_rl.configs import resolve_preset
     from vo_rl.evaluation.calibrate import CalibrationConfig, Clock, report_tables
     from vo_rl.evaluation.calibrate import calibrate_runtime as run
     from vo_rl.frontend.config import FrontendConfig, load_frontend_preset
-
-    from vo_rl.configs import resolve_preset
 
     fcfg = load_frontend_preset(resolve_preset(preset))[0] if preset is not None else FrontendConfig()
     check_choice("--clock", clock, [c.value for c in Clock])
@@ -146,10 +145,9 @@ def pretrain_encoder(
     Context = frame + a sampled FAST threshold, action = KLT patch size, reward = minus the mean
     feature drift against ground-truth flow (gamma 0, one step per frame pair).
     """
+    from vo_rl.configs import resolve_config
     from vo_rl.encoder.pretrain import load_pretrain_config
     from vo_rl.encoder.pretrain import pretrain_encoder as run
-
-    from vo_rl.configs import resolve_config
 
     cfg = load_pretrain_config(resolve_config(config, "train.yaml"),
                                {"steps": steps, "seed": seed, "device": device})

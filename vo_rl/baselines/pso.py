@@ -29,7 +29,7 @@ from typing import Any, Callable, Hashable, Sequence
 import nevergrad as ng
 import numpy as np
 
-from vo_data import atomic
+from vo_data import atomic, lock
 from vo_data import store as vstore
 from vo_data.config import check_range, config_to_dict, read_yaml_mapping
 from vo_data.errors import UserError
@@ -238,7 +238,7 @@ def optimise_static(stores: Sequence[str], config: str, section: str, split: str
     out = Path(out)
     if out.suffix not in (".yaml", ".yml"):
         raise UserError(f"--out {out}: expected a .yaml path")
-    atomic.check_output(out, "file", "--out")
+    lock.check_output_file(out, "PSO result (--out)")
     tc = load_train_config(config, section)
     env_cfg = tc.env
     if s is not None:

@@ -39,7 +39,7 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.utils import set_random_seed
 
-from vo_data import atomic
+from vo_data import lock
 from vo_data import store as vstore
 from vo_data.config import check_range, config_to_dict, load_config, read_yaml_mapping
 from vo_data.errors import UserError
@@ -216,10 +216,15 @@ def _extractor_class():
 
 def pretrain_encoder(stores: Sequence[str], cfg: PretrainConfig, out_dir: str | Path,
                      progress: bool = True) -> str:
-    """Train the encoder on the bandit with SAC, freeze and save it; returns the encoder id."""
+    """Train the encoder on the bandit with SAC, freeze and save it; returns the encoder id.
+
+    ``out_dir`` is held by one writer at a time (a second pretraining into it is refused)."""
+    out = lock.check_output_dir(out_dir, "encoder directory (--out)", create=False)
+    with lock.writer_lock(out, "encoder directory"):
+        return _pretrain_encoder(stores, cfg, out, progress)
 
 
-    out = atomic.check_output(out_dir, "dir", "--out")
+def _pretrain_encoder(stores: Sequence[str], cfg: PretrainConfig, out: Path, progress: bool) -> str:
     stores = vstore.canonical_urls(stores)
     if (out / "encoder.json").is_file():
         done = read_encoder_meta(out)

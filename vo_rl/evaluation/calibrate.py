@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 import yaml
 
-from vo_data import atomic
+from vo_data import atomic, lock
 from vo_data import store as vstore
 from vo_data.config import check_range, config_to_dict
 from vo_data.errors import UserError
@@ -253,7 +253,7 @@ def calibrate_runtime(store: str, frontend_cfg: Any, cfg: CalibrationConfig,
                       report: Callable[[Calibration], None] | None = None) -> Calibration:
     """Collect samples, fit, optionally save the config; ``report`` prints the result."""
     if out is not None:
-        atomic.check_output(out, "file", "--out")
+        lock.check_output_file(out, "calibration (--out)")
     samples = collect_samples(store, frontend_cfg, cfg, progress=progress)
     cal = fit_samples(samples, beta0=cfg.beta0, clock=cfg.clock)
     if out is not None:

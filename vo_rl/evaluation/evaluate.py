@@ -45,7 +45,7 @@ from typing import Any, Callable, Sequence
 
 import torch
 
-from vo_data import atomic
+from vo_data import atomic, lock
 from vo_data import store as vstore
 from vo_data.config import check_range, config_to_dict, load_config, read_yaml_mapping
 from vo_data.errors import UserError
@@ -373,8 +373,14 @@ class EvalResult:
 
 
 def evaluate(cfg: EvalConfig, *, progress: bool = True, warn: Callable[[str], None] = print) -> EvalResult:
-    """Run every method at every (s, rate) and write records, tables and figures into ``cfg.out``."""
-    atomic.check_output(cfg.out, "dir", "--out")
+    """Run every method at every (s, rate) and write records, tables and figures into ``cfg.out``
+    (held by one writer at a time: a second evaluate into the same folder is refused)."""
+    lock.check_output_dir(cfg.out, "results directory (--out)", create=False)
+    with lock.writer_lock(cfg.out, "results directory"):
+        return _evaluate(cfg, progress=progress, warn=warn)
+
+
+def _evaluate(cfg: EvalConfig, *, progress: bool, warn: Callable[[str], None]) -> EvalResult:
     methods = resolve_methods(cfg.policies)
     splits, env_cfg, settings_from = load_settings(cfg, methods)
     stores = vstore.canonical_urls(cfg.data)

@@ -26,7 +26,7 @@ from typing import Any, Callable, Iterable, Iterator, Sequence
 import cv2
 import numpy as np
 
-from vo_data import atomic
+from vo_data import atomic, lock
 from vo_data import store as vstore
 from vo_data.errors import UserError
 from vo_data.progress import progress_bar
@@ -153,7 +153,7 @@ def run_track(store: str, trajectory: str, regime: Regime, params: Any, frontend
     """
     for path, what in ((json_out, "--json"), (plot_out, "--plot")):
         if path is not None:
-            atomic.check_output(path, "file", what)
+            lock.check_output_file(path, what)
     root = vstore.open_store(store, "r")
     group = vstore.trajectory_group(root, trajectory)
     if not vstore.is_complete(group):

@@ -37,7 +37,7 @@ import onnxruntime as ort
 import torch
 from torch import nn
 
-from vo_data import atomic
+from vo_data import atomic, lock
 from vo_data.errors import UserError
 from vo_rl.encoder.model import load_encoder
 from vo_rl.rl.policy import DeterministicActor
@@ -319,7 +319,14 @@ def export_run(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None,
     run = Path(run_dir)
     if not run.is_dir():
         raise UserError(f"{run}: no such run directory; expected one written by `vo-rl train`")
-    out = atomic.check_output(Path(out_dir) if out_dir else run / "export", "dir", "--out")
+    out = lock.check_output_dir(Path(out_dir) if out_dir else run / "export", "export directory (--out)",
+                                create=False)
+    with lock.writer_lock(out, "export directory"):
+        return _export(run, fmt, out, image_dtype, height, width)
+
+
+def _export(run: Path, fmt: str, out: Path, image_dtype: str, height: int | None,
+            width: int | None) -> dict[str, Any]:
     deploy, layout, env_json = load_deployable(run, image_dtype)
     h, w = _image_size(run, height, width)
     env_cfg = env_json.get("env", {})

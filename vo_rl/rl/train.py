@@ -57,7 +57,7 @@ from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.utils import LinearSchedule, set_random_seed
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
-from vo_data import atomic
+from vo_data import atomic, lock
 from vo_data import store as vstore
 from vo_data.config import check_choice, check_range, config_to_dict, load_config, read_yaml_mapping
 from vo_data.errors import UserError
@@ -333,7 +333,7 @@ def ppo_kwargs(cfg: TrainConfig) -> dict[str, Any]:
 def _prepare_run_dir(out: Path, cfg: TrainConfig, resume: bool, argv: Sequence[str],
                      stores: Sequence[str]) -> bool:
     """Create or check the run directory; returns whether a finished run is already there."""
-    if out.exists() and any(out.iterdir()) and not resume:
+    if out.exists() and any(p.name != lock.LOCK_NAME for p in out.iterdir()) and not resume:
         raise UserError(f"{out}: run directory exists and is not empty; expected a new --out or --resume")
     if resume and (out / "run.json").is_file():
         before = json.loads((out / "run.json").read_text()).get("data")
@@ -375,8 +375,16 @@ def train(stores: Sequence[str], cfg: TrainConfig, out_dir: str | Path, *, resum
         argv: the command line, recorded in run.json.
         progress: show a rich progress bar.
         notice: where warnings and notices go (default stderr).
+
+    The run directory is held by one writer at a time: a second ``train`` into it is refused.
     """
-    out = atomic.check_output(out_dir, "dir", "--out")
+    out = lock.check_output_dir(out_dir, "run directory (--out)", create=False)
+    with lock.writer_lock(out, "run directory"):
+        return _train(stores, cfg, out, resume=resume, argv=argv, progress=progress, notice=notice)
+
+
+def _train(stores: Sequence[str], cfg: TrainConfig, out: Path, *, resume: bool, argv: Sequence[str],
+           progress: bool, notice: Callable[[str], None]) -> Path:
     if not cfg.encoder:
         raise UserError("encoder: no encoder directory; expected `encoder:` in the config or "
                         "--encoder DIR (make one with `vo-rl pretrain-encoder`)")

@@ -351,3 +351,35 @@ def test_video_per_method_and_trajectory(setup, tmp_path):
                      warn=lambda m: None)
     assert json.loads(again.paths["evaluation.json"].read_text())["jobs_run"] == 0
     assert res.paths["table.csv"].is_file()
+
+
+def test_a_second_writer_of_a_results_or_run_directory_is_refused(setup, tmp_path):
+    import subprocess
+    import sys
+
+    from vo_data.lock import LockedError
+    from vo_rl.evaluation.evaluate import EvalConfig, evaluate
+    from vo_rl.rl.train import load_train_config, train
+
+    held = {"results": tmp_path / "results", "run": tmp_path / "run"}
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time\nfrom vo_data.lock import writer_lock\n"
+         f"with writer_lock({str(held['results'])!r}), writer_lock({str(held['run'])!r}):\n"
+         "    print('held', flush=True)\n    time.sleep(300)\n"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(LockedError, match=rf"pid {holder.pid}"):
+            evaluate(EvalConfig(data=(setup["s10"],), policies=("static:openvins",), out=str(held["results"]),
+                                rates_hz=(10.0,), s=(1.0,), config=setup["config"], workers=1, plots=False),
+                     progress=False)
+        with pytest.raises(LockedError, match="in use by another writer"):
+            train([setup["s10"]], load_train_config(setup["config"]), held["run"], progress=False)
+        assert sorted(p.name for p in held["results"].iterdir()) == [".vo-adapt.lock"]  # nothing written
+    finally:
+        holder.kill()
+        holder.wait()
+    # the holder died (SIGKILL): the OS released its locks, the folder is usable at once
+    evaluate(EvalConfig(data=(setup["s10"],), policies=("static:openvins",), out=str(held["results"]),
+                        rates_hz=(10.0,), s=(1.0,), config=setup["config"], workers=1, plots=False),
+             progress=False, warn=lambda m: None)
+    assert (held["results"] / "table.csv").is_file()

@@ -271,7 +271,7 @@ def test_output_paths_are_checked_before_any_work(tmp_path, encoder_dir):
     afile = tmp_path / "afile"
     afile.write_text("x")
     cfg = load_train_config(CONFIG, overrides={"encoder": encoder_dir})
-    with pytest.raises(UserError, match="is a file; expected a directory"):
+    with pytest.raises(UserError, match="is a file; expected a folder"):
         train(["/nonexistent.zarr"], cfg, afile, progress=False)   # before the store is even opened
     with pytest.raises(UserError, match="afile is a file"):
         train(["/nonexistent.zarr"], cfg, afile / "run", progress=False)
