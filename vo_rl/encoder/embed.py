@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -57,6 +57,12 @@ def embed_store(store_url: str | Path, encoder_dir: str | Path,
 
     encoder, enc_id = load_encoder(encoder_dir)
     url = str(store_url)
+    with vstore.writer_lock(url):  # one writer per store: embed, augment, upsample, convert
+        return _embed_store(url, encoder, enc_id, encoder_dir, regimes, force, show_progress)
+
+
+def _embed_store(url: str, encoder: Any, enc_id: str, encoder_dir: str | Path, regimes: Sequence[Regime],
+                 force: bool, show_progress: bool) -> EmbedReport:
     root = vstore.open_store(url, "r+")
     keys = vstore.list_trajectories(root)
     if not keys:
