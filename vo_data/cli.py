@@ -50,50 +50,66 @@ def convert(
     """
     from pathlib import Path
 
+    options = {"--intrinsics": intrinsics, "--rate-hz": rate_hz, "--camera": camera, "--format": fmt,
+               "--calib": calib}
+    run = dict(chunk_frames=chunk_frames, workers=workers, scheduler=scheduler)
+    if Path(raw_root).is_file():
+        report = _convert_h5(raw_root, store, options, **run)
+    elif _is_real(raw_root, fmt):
+        report = _convert_real(raw_root, store, options, **run)
+    else:
+        report = _convert_tartanair(raw_root, store, options, **run)
+    report.print_summary(store)
+    if report.failures:
+        raise typer.Exit(UserError.exit_code)
+
+
+def _convert_h5(raw_root: str, store: str, options: dict, **run):
+    from vo_data.stages.import_h5 import ImportConfig, import_h5
+
+    given = [o for o, v in options.items() if v is not None]
+    if given:
+        raise UserError(f"{raw_root}: {', '.join(given)} apply to raw folders only; expected none "
+                        "with an HDF5 file (it carries its own K, rate and camera)")
+    return import_h5(raw_root, store, ImportConfig(chunk_frames=run.pop("chunk_frames")), **run)
+
+
+def _is_real(raw_root: str, fmt: str | None) -> bool:
+    """Whether RAW_ROOT is EuRoC / TUM-VI / UZH-FPV data (named by --format, else detected)."""
+    from pathlib import Path
+
     from vo_data.config import check_choice
 
-    if Path(raw_root).is_file():
-        from vo_data.stages.import_h5 import ImportConfig, import_h5
-
-        given = [o for o, v in (("--intrinsics", intrinsics), ("--rate-hz", rate_hz), ("--camera", camera),
-                                ("--format", fmt), ("--calib", calib)) if v is not None]
-        if given:
-            raise UserError(f"{raw_root}: {', '.join(given)} apply to raw folders only; expected none "
-                            "with an HDF5 file (it carries its own K, rate and camera)")
-        report = import_h5(raw_root, store, ImportConfig(chunk_frames=chunk_frames), workers=workers,
-                           scheduler=scheduler)
-        report.print_summary(store)
-        if report.failures:
-            raise typer.Exit(UserError.exit_code)
-        return
     if fmt is not None:
         check_choice("--format", fmt, ("tartanair", "euroc", "tumvi", "uzhfpv"))
-    real = fmt in ("euroc", "tumvi", "uzhfpv")
-    if fmt is None and Path(raw_root).is_dir():
-        from vo_data.datasets.readers import discover_sequences
+        return fmt != "tartanair"
+    if not Path(raw_root).is_dir():
+        return False
+    from vo_data.datasets.readers import discover_sequences
 
-        try:
-            real = bool(discover_sequences(Path(raw_root)))
-        except UserError:
-            real = False
-    if real:
-        if intrinsics is not None or rate_hz is not None:
-            raise UserError("--intrinsics/--rate-hz: the real datasets take both from their files; "
-                            "expected them only with TartanAirV2 data")
-        from vo_data.stages.convert_real import RealConvertConfig, convert_real
+    try:
+        return bool(discover_sequences(Path(raw_root)))
+    except UserError:
+        return False
 
-        rcfg = RealConvertConfig(format=fmt, calib=calib, camera=camera or "cam0", chunk_frames=chunk_frames)
-        report = convert_real(raw_root, store, rcfg, workers=workers, scheduler=scheduler)
-        report.print_summary(store)
-        if report.failures:
-            raise typer.Exit(UserError.exit_code)
-        return
-    if calib is not None:
-        raise UserError("--calib: only for EuRoC / TUM-VI / UZH-FPV sequences")
+
+def _convert_real(raw_root: str, store: str, options: dict, **run):
+    from vo_data.stages.convert_real import RealConvertConfig, convert_real
+
+    if options["--intrinsics"] is not None or options["--rate-hz"] is not None:
+        raise UserError("--intrinsics/--rate-hz: the real datasets take both from their files; "
+                        "expected them only with TartanAirV2 data")
+    rcfg = RealConvertConfig(format=options["--format"], calib=options["--calib"],
+                             camera=options["--camera"] or "cam0", chunk_frames=run.pop("chunk_frames"))
+    return convert_real(raw_root, store, rcfg, **run)
+
+
+def _convert_tartanair(raw_root: str, store: str, options: dict, **run):
     from vo_data.stages.convert import ConvertConfig, convert as run_convert
 
-    rate_hz = 10.0 if rate_hz is None else rate_hz
-    camera = "lcam_front" if camera is None else camera
+    if options["--calib"] is not None:
+        raise UserError("--calib: only for EuRoC / TUM-VI / UZH-FPV sequences")
+    intrinsics, rate_hz, camera = options["--intrinsics"], options["--rate-hz"], options["--camera"]
     values = None
     if intrinsics is not None:
         try:
@@ -102,11 +118,10 @@ def convert(
             raise UserError(f"--intrinsics {intrinsics!r}: expected four numbers fx,fy,cx,cy") from None
         if len(values) != 4:
             raise UserError(f"--intrinsics {intrinsics!r}: {len(values)} values; expected four: fx,fy,cx,cy")
-    cfg = ConvertConfig(rate_hz=rate_hz, intrinsics=values, chunk_frames=chunk_frames, camera=camera)
-    report = run_convert(raw_root, store, cfg, workers=workers, scheduler=scheduler)
-    report.print_summary(store)
-    if report.failures:
-        raise typer.Exit(UserError.exit_code)
+    cfg = ConvertConfig(rate_hz=10.0 if rate_hz is None else rate_hz, intrinsics=values,
+                        chunk_frames=run.pop("chunk_frames"),
+                        camera="lcam_front" if camera is None else camera)
+    return run_convert(raw_root, store, cfg, **run)
 
 
 @app.command()
