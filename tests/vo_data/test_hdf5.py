@@ -276,7 +276,7 @@ def test_memory_stays_bounded_with_trajectory_length(tmp_path):
     def plane_store(t: int) -> str:
         url = tmp_path / f"s{t}.zarr"
         root = store.create_store(str(url))
-        size = 32
+        size = 64
         grp = store.begin_trajectory(root, "P/Data_easy/P000", {
             "rate_hz": 10.0, "width": size, "height": size, "K": g.intrinsics_matrix(size, size).tolist(),
             "camera": "c", "world_frame": "ned", "camera_axes": "opencv", "source": "test"},
@@ -290,11 +290,17 @@ def test_memory_stays_bounded_with_trajectory_length(tmp_path):
         store.mark_complete(grp)
         return str(url)
 
-    srcs = {t: plane_store(t) for t in (6, 60)}
-    export(srcs[6], tmp_path / "warm.h5", show_progress=False)  # imports outside the measurement
-    import_h5(tmp_path / "warm.h5", tmp_path / "warm.zarr", show_progress=False)
+    import gc
+
+    srcs = {t: plane_store(t) for t in (6, 60, 240)}
+    # warm-up runs: imports, caches and the allocator's first arenas outside the measurement
+    for t in (6, 60):
+        export(srcs[t], tmp_path / f"warm{t}.h5", show_progress=False)
+        import_h5(tmp_path / f"warm{t}.h5", tmp_path / f"warm{t}.zarr", show_progress=False)
     peaks = {}
-    for t, src in srcs.items():
+    for t in (60, 240):
+        src = srcs[t]
+        gc.collect()
         tracemalloc.start()
         export(src, tmp_path / f"o{t}.h5", show_progress=False)
         exp_peak = tracemalloc.get_traced_memory()[1]
@@ -302,10 +308,12 @@ def test_memory_stays_bounded_with_trajectory_length(tmp_path):
         import_h5(tmp_path / f"o{t}.h5", tmp_path / f"b{t}.zarr", show_progress=False)
         peaks[t] = (exp_peak, tracemalloc.get_traced_memory()[1])
         tracemalloc.stop()
-    frame_bytes = 32 * 32 * (3 + 4 + 8 + 1)
-    # holding the whole 60-frame trajectory would add 54 frames (~0.9 MB); blocks are 2 frames
+    frame_bytes = 64 * 64 * (3 + 4 + 8 + 1)
+    # holding the whole trajectory would add 180 frames (~11.8 MB) at T = 240; blocks are 2 frames.
+    # What may grow with T is bookkeeping per chunk (zarr's list of stored chunk keys when the
+    # import validates, HDF5 objects), well under a kilobyte per frame.
     for i, what in enumerate(("export", "import")):
-        assert peaks[60][i] - peaks[6][i] < 12 * frame_bytes, (what, peaks)
+        assert peaks[240][i] - peaks[60][i] < 12 * frame_bytes, (what, peaks)
 
 
 def test_sigkill_leaves_no_file_and_rerun_cleans_up(fixture_store, tmp_path):
