@@ -112,8 +112,9 @@ def main() -> int:
         console.print(f"[green]done in {time.perf_counter() - t0:.1f} s")
     console.print(Rule(f"[bold green]demo finished in {time.perf_counter() - t_start:.0f} s"))
     name = p["track_trajectory"].replace("/", "_")
-    console.print(f"contact sheet: {ROOT / p['results_dir'] / f'preview_{name}_40hz.png'}")
-    console.print(f"overlay video: {ROOT / p['results_dir'] / f'tracks_{name}_20hz_blur.mp4'}")
+    # plain print: rich wraps long lines when stdout is not a terminal, splitting the paths
+    print(f"contact sheet: {ROOT / p['results_dir'] / f'preview_{name}_40hz.png'}", flush=True)
+    print(f"overlay video: {ROOT / p['results_dir'] / f'tracks_{name}_20hz_blur.mp4'}", flush=True)
     return 0
 
 
