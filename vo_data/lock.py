@@ -112,7 +112,8 @@ def check_output_dir(path: str | Path, what: str = "output", create: bool = True
     for parent in [p, *p.parents]:
         if parent.exists():
             if not parent.is_dir():
-                raise UserError(f"{p}: {parent} is a file; expected a folder for the {what}")
+                which = "is a file" if parent == p else f"{parent} is a file"
+                raise UserError(f"{p}: {which}; expected a folder for the {what}")
             break
     if create:
         try:

@@ -188,6 +188,8 @@ def time_chunk(name: str, shape: tuple[int, ...], chunk_frames: int) -> int:
 
 # ----------------------------------------------------------------------------- opening
 def _open_group(url: str, mode: str, use_consolidated: bool | None) -> zarr.Group:
+    if url.startswith("file://"):  # zarr's LocalStore, like a plain path (fsspec's would not mkdir)
+        url = url[len("file://"):]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # zarr warns that consolidated metadata is not in the v3 spec
         return zarr.open_group(url, mode=mode, use_consolidated=use_consolidated)
