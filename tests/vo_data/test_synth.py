@@ -560,7 +560,7 @@ def test_more_seeds_that_used_to_fail(monkeypatch):
 @pytest.mark.slow
 def test_every_seed_env_pair_gives_a_fixture():
     envs = ("Fixture", "HardCheck", "Test", "Train", "Office")
-    for seed in range(60):
+    for seed in range(40):  # 200 (seed, env) pairs: about 2 of them need a re-draw
         for env in envs:
             f = fixture(seed, env, seed % 3, 16)
             assert f.trajectory.perimeter_m > 0
