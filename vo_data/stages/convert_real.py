@@ -203,11 +203,12 @@ def convert_real(raw: str | Path, store_url: str | Path, config: RealConvertConf
     if dup:
         raise UserError(f"{raw}: two sequences map to the store key {dup[0]!r}; expected distinct "
                         "sequence folder names")
-    root = store.create_store(url)
-    store.require_parents(root, keys)
-    totals = [image_count(t.fmt, t.path) for t in tasks]
-    return run_stage(convert_sequence, tasks, totals, stage=STAGE, done=DONE, store_url=url,
-                     workers=workers, scheduler=scheduler, show_progress=show_progress)
+    with store.writer_lock(url):  # one writer per store, held until the last write
+        root = store.create_store(url)
+        store.require_parents(root, keys)
+        totals = [image_count(t.fmt, t.path) for t in tasks]
+        return run_stage(convert_sequence, tasks, totals, stage=STAGE, done=DONE, store_url=url,
+                         workers=workers, scheduler=scheduler, show_progress=show_progress)
 
 
 def image_count(fmt: str, path: Path) -> int:
