@@ -179,15 +179,15 @@ def preview(url: str, key: str | None, out: str | Path, frames: str | None = Non
     if not cols:
         raise UserError(f"{where}: no image arrays; expected rgb, depth_m, flow or images/<regime>")
     h_img, w_img = int(group.attrs["height"]), int(group.attrs["width"])
-    stamps = np.asarray(group["stamp_s"][:], np.float64)
-    src_idx = np.asarray(group["source_index"][:], np.float64) if "source_index" in group else None
+    stamps = np.asarray(store.read_frames(group["stamp_s"]), np.float64)
+    src_idx = np.asarray(store.read_frames(group["source_index"]), np.float64) if "source_index" in group else None
 
     data: dict[tuple[int, str], np.ndarray] = {}
     for r, i in enumerate(rows):
         for _, a in cols:
             arr = group[a]
             if i < arr.shape[0]:
-                data[(r, a)] = np.asarray(arr[i])
+                data[(r, a)] = store.read_frames(arr, i, i + 1)[0]
     depth_lo, depth_hi = _robust_range([v for (_, a), v in data.items() if a == "depth_m"], 1, 99)
     mags = [np.hypot(*np.moveaxis(v, -1, 0))[data[(r, "flow_mask")] == FlowMask.VALID]
             if (r, "flow_mask") in data else np.hypot(*np.moveaxis(v, -1, 0))

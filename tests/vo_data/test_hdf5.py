@@ -285,6 +285,9 @@ def test_memory_stays_bounded_with_trajectory_length(tmp_path):
         for s, e in store.iter_chunk_ranges(t, 2):
             store.write_frames(grp["rgb"], s, rng.integers(0, 255, (e - s, size, size, 3), dtype=np.uint8))
             store.write_frames(grp["depth_m"], s, rng.uniform(1, 2, (e - s, size, size)).astype(np.float32))
+        for s, e in store.iter_chunk_ranges(t - 1, 2):  # every chunk stored (a missing one is damage)
+            store.write_frames(grp["flow_px"], s, np.zeros((e - s, size, size, 2), np.float32))
+            store.write_frames(grp["flow_mask"], s, np.zeros((e - s, size, size), np.uint8))
         store.write_frames(grp["T_world_cam"], 0, np.tile(np.eye(4), (t, 1, 1)))
         store.write_frames(grp["stamp_s"], 0, np.arange(t) / 10.0)
         store.mark_complete(grp)

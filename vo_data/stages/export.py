@@ -122,7 +122,7 @@ def _write_group(f, group, task: ExportTask, progress: Callable[[int], None] | N
     images = [n for n in src if n not in records]
     for n in records:  # small: their own (long) chunks
         for s, e in store.iter_chunk_ranges(src[n].shape[0], int(src[n].chunks[0])):
-            dst[n][s:e] = src[n][s:e]
+            dst[n][s:e] = store.read_frames(src[n], s, e)
     t = int(group["stamp_s"].shape[0])
     _write_images(src, dst, images, t, cfg, task.threads, progress)
     return t
@@ -148,7 +148,7 @@ def _write_images(src: dict, dst: dict, images: list[str], t: int, cfg: ExportCo
     filters = {n: hdf5.filter_for(n, src[n].dtype, cfg.filter_override) for n in images}
 
     def read(s: int, e: int) -> dict[str, np.ndarray]:
-        return {n: np.asarray(src[n][s:min(e, src[n].shape[0])]) for n in images if src[n].shape[0] > s}
+        return {n: store.read_frames(src[n], s, e) for n in images if src[n].shape[0] > s}
 
     def submit(pool, s: int, block: dict[str, np.ndarray]) -> list:
         jobs = []

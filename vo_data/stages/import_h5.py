@@ -243,8 +243,9 @@ def import_h5(h5_path: str | Path, store_url: str | Path, config: ImportConfig =
         for k in keys:
             st = f[k].get("stamp_s")
             totals.append(int(st.shape[0]) if st is not None and st.ndim == 1 else 0)
-    root = store.create_store(url)  # also drops stale consolidated metadata before any worker writes
-    store.require_parents(root, keys)
-    tasks = [ImportTask(k, path, url, config) for k in keys]
-    return run_stage(import_trajectory, tasks, totals, stage=STAGE, done=DONE, store_url=url,
-                     workers=workers, scheduler=scheduler, show_progress=show_progress)
+    with store.writer_lock(url):  # one writer per store, held until the last write
+        root = store.create_store(url)  # also drops stale consolidated metadata before any worker writes
+        store.require_parents(root, keys)
+        tasks = [ImportTask(k, path, url, config) for k in keys]
+        return run_stage(import_trajectory, tasks, totals, stage=STAGE, done=DONE, store_url=url,
+                         workers=workers, scheduler=scheduler, show_progress=show_progress)
