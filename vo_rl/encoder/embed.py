@@ -97,7 +97,7 @@ def _embed_store(url: str, encoder: Any, enc_id: str, encoder_dir: str | Path, r
                 s = start
                 while s < stop:
                     e = min(stop, (s // in_chunk + 1) * in_chunk)
-                    block[s - start:e - start] = embed_gray(encoder, np.asarray(images[s:e]))
+                    block[s - start:e - start] = embed_gray(encoder, vstore.read_frames(images, s, e))
                     bar.advance(task, e - s)
                     s = e
                 vstore.write_frames(arr, start, block)
