@@ -5,14 +5,23 @@
    sequence; then a bare ``KLTFrontend`` runs ``update`` on exactly the frames the env processed
    (preloaded into memory) with the same parameters. Goal: env / bare <= 1.25.
 2. Training transitions per second of ``vo-rl train``'s PPO (paper hyperparameters except
-   n_envs, and batch = one rollout) with 1 worker (DummyVecEnv) and 2 workers (SubprocVecEnv,
-   spawn), against the ideal ``min(workers, cores) / env step time``. Goal: >= 0.8.
+   n_envs, and batch = one rollout) with n workers x ``--envs-per-worker`` envs each (1 worker:
+   all envs in the learner's process, DummyVecEnv; n > 1: ``GroupedSubprocVecEnv``, spawn),
+   against the ideal ``min(workers, cores) / env step time``. Goal: >= 0.8 (issue 13).
+   Also printed: the env step's CPU time over all its threads (the loader's prefetch thread
+   decodes chunks next to the frontend: on n busy cores each worker pays it too, so
+   ``n / env CPU`` is the ceiling with n workers on n cores) and the learner's CPU time per
+   transition (rollout forwards, buffers, the PPO update: the serial share, since the learner
+   waits while the workers step). From those two, the projection to 16 cores (Amdahl:
+   ``1 / (env CPU / 16 + learner CPU)``) and the cost of 5e7 transitions.
 
-Prints peak RSS (this process and its children). Small defaults finish in about a minute on an
-idle 2-core machine; ``--size 640 --steps 2000`` is closer to TartanAirV2.
+Prints peak RSS (this process and its children) and the load average. Small defaults finish in
+a few minutes on an idle 2-core machine; ``--size 640 --steps 2000`` is closer to TartanAirV2.
+``--store S --encoder E`` reuse a store (with ``vo-rl embed`` embeddings of encoder E) instead of
+building the fixture.
 
     .venv/bin/python benchmarks/bench_env.py [--size 128] [--frames 60] [--steps 600]
-        [--train-steps 2048] [--no-train]
+        [--train-steps 2048] [--envs-per-worker 4] [--no-train] [--store S --encoder E]
 """
 
 from __future__ import annotations
@@ -93,14 +102,16 @@ def bench_env(store: str, enc_dir: str, enc_id: str, steps: int, block: int, see
     fe = {r.key: KLTFrontend(EnvConfig().frontend, np.asarray(r.K)) for r in refs}
     env = FrontendEnv(refs, EnvConfig(), seed=seed, encoder_dir=enc_dir, encoder_id=enc_id)
     env.reset(seed=seed)
-    env_s = bare_s = 0.0
+    env_s = bare_s = env_cpu = env_thread = 0.0
     for lo in range(0, steps, block):
         hi = min(lo + block, steps)
-        t0 = time.perf_counter()
+        t0, c0, th0 = time.perf_counter(), time.process_time(), time.thread_time()
         for a in actions[lo:hi]:
             if env.step(a)[3]:
                 env.reset()
         env_s += time.perf_counter() - t0
+        env_cpu += time.process_time() - c0  # all threads: the loader's prefetch included
+        env_thread += time.thread_time() - th0  # the stepping thread alone
         t0 = time.perf_counter()
         for (k, f, _, _), gray, p in zip(plan[lo:hi], frames[lo:hi], params[lo:hi]):
             if f == 0:
@@ -110,35 +121,40 @@ def bench_env(store: str, enc_dir: str, enc_id: str, steps: int, block: int, see
     assert env.live_embeddings == 0, "benchmark expects cached embeddings"
     env.close()
     return {"steps": steps, "env_ms": env_s / steps * 1e3, "bare_ms": bare_s / steps * 1e3,
+            "env_cpu_ms": env_cpu / steps * 1e3, "env_thread_ms": env_thread / steps * 1e3,
             "ratio": env_s / bare_s}
 
 
-def bench_train(store: str, enc_dir: str, enc_id: str, n_envs: int, total: int) -> float:
-    """Steady-state PPO transitions/s of the trainer's pieces (vec env, policy, callbacks): one
-    warm-up rollout + update first (worker start, numba loading), then ``total`` timed."""
+def bench_train(store: str, enc_dir: str, enc_id: str, workers: int, envs_per_worker: int,
+                total: int) -> dict:
+    """Steady-state PPO transitions/s and learner CPU per transition of the trainer's pieces (vec
+    env, policy, callbacks): one warm-up rollout + update first (worker start, numba loading),
+    then ``total`` (rounded up to whole rollouts) timed."""
     from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import Logger
 
-    from vo_rl.rl.policy import PrivilegedCriticPolicy
-    from vo_rl.streams.splits import resolve_split
-    from vo_rl.rl.train import load_train_config, make_vec_env, ppo_kwargs
     from vo_rl.rl.callbacks import TorchThreads
+    from vo_rl.rl.policy import PrivilegedCriticPolicy
+    from vo_rl.rl.train import load_train_config, make_vec_env, ppo_kwargs
+    from vo_rl.streams.splits import resolve_split
 
+    n_envs = workers * envs_per_worker
     cfg = load_train_config(REPO / "configs" / "train.yaml", overrides={
-        "n_envs": n_envs, "total_steps": total, "encoder": enc_dir,
-        "vec_env": "subproc" if n_envs > 1 else "dummy",
+        "n_envs": n_envs, "total_steps": total, "encoder": enc_dir, "workers": workers,
+        "vec_env": "subproc" if workers > 1 else "dummy",
         "ppo": {"n_steps": 128, "batch_size": 128 * n_envs}})
     refs = resolve_split([store], cfg.splits, "train")
     vec = make_vec_env(refs, cfg, enc_dir, enc_id)
     try:
         model = PPO(PrivilegedCriticPolicy, vec, device="cpu", verbose=0, **ppo_kwargs(cfg))
-        from stable_baselines3.common.logger import Logger
-
         model.set_logger(Logger(None, []))  # no SB3 temp log folder
         threads = TorchThreads(cfg.torch_threads)
         model.learn(128 * n_envs, callback=threads)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         model.learn(total, callback=threads, reset_num_timesteps=False)
-        return (model.num_timesteps - 128 * n_envs) / (time.perf_counter() - t0)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        n = model.num_timesteps - 128 * n_envs
+        return {"tps": n / wall, "learner_cpu_ms": cpu / n * 1e3, "n_envs": n_envs}
     finally:
         vec.close()
 
@@ -158,38 +174,69 @@ def main() -> None:
     ap.add_argument("--block", type=int, default=20, help="steps per alternated env/bare block")
     ap.add_argument("--train-steps", type=int, default=2048, help="transitions per training run")
     ap.add_argument("--no-train", action="store_true", help="skip the training-throughput part")
+    ap.add_argument("--envs-per-worker", type=int, default=4,
+                    help="envs per worker process in the training runs (1: one env per process)")
+    ap.add_argument("--workers", default="1,2", help="worker counts of the training runs")
+    ap.add_argument("--store", help="existing store to use instead of building the fixture")
+    ap.add_argument("--encoder", help="encoder dir whose embeddings --store holds (with --store)")
     args = ap.parse_args()
+    if bool(args.store) != bool(args.encoder):
+        ap.error("--store and --encoder go together")
 
     import torch
 
     from vo_rl.encoder.embed import embed_store
-    from vo_rl.encoder.model import ImageEncoder, freeze, save_encoder
+    from vo_rl.encoder.model import ImageEncoder, freeze, read_encoder_meta, save_encoder
 
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    load0 = os.getloadavg()[0]
     with tempfile.TemporaryDirectory(prefix="bench_env_") as tmp:
         tmp = Path(tmp)
         t0 = time.perf_counter()
-        store = build_store(tmp, args.size, args.frames, args.trajectories)
-        torch.manual_seed(0)
-        enc_dir = str(tmp / "enc")
-        enc_id = save_encoder(freeze(ImageEncoder()), enc_dir)
-        embed_store(store, enc_dir, show_progress=False)
-        print(f"fixture: {args.trajectories} x {args.frames} frames, {args.size}x{args.size} px "
-              f"(built in {time.perf_counter() - t0:.1f} s); {cores} cores")
+        if args.store:
+            store, enc_dir = args.store, args.encoder
+            enc_id = read_encoder_meta(enc_dir)["encoder_id"]
+            print(f"store {store}, encoder {enc_id}; {cores} cores")
+        else:
+            store = build_store(tmp, args.size, args.frames, args.trajectories)
+            torch.manual_seed(0)
+            enc_dir = str(tmp / "enc")
+            enc_id = save_encoder(freeze(ImageEncoder()), enc_dir)
+            embed_store(store, enc_dir, show_progress=False)
+            print(f"fixture: {args.trajectories} x {args.frames} frames, {args.size}x{args.size} px "
+                  f"(built in {time.perf_counter() - t0:.1f} s); {cores} cores")
         r = bench_env(store, enc_dir, enc_id, args.steps, args.block)
         print(f"env step       {r['env_ms']:7.3f} ms   bare frontend {r['bare_ms']:7.3f} ms   "
               f"ratio {r['ratio']:.3f}  (goal <= 1.25)")
+        print(f"env step CPU   {r['env_thread_ms']:7.3f} ms in the stepping thread (= the step's wall "
+              f"time on a quiet machine), {r['env_cpu_ms']:7.3f} ms with the loader's prefetch thread "
+              f"(what one core pays per step when every core runs a worker)")
         if not args.no_train:
-            step_s = r["env_ms"] / 1e3
-            for workers in (1, 2):
-                tps = bench_train(store, enc_dir, enc_id, workers, args.train_steps)
+            step_s, cpu_s = r["env_ms"] / 1e3, r["env_cpu_ms"] / 1e3
+            k = args.envs_per_worker
+            runs = {}
+            for workers in (int(w) for w in args.workers.split(",")):
+                t = bench_train(store, enc_dir, enc_id, workers, k, args.train_steps)
+                runs[workers] = t
                 ideal = min(workers, cores) / step_s
-                print(f"train {workers} worker{'s' if workers > 1 else ' '}  {tps:8.1f} transitions/s   "
-                      f"ideal {ideal:8.1f}   ratio {tps / ideal:.3f}  (goal >= 0.8)")
-            print(f"5e7 transitions at the {workers}-worker rate: {5e7 / tps / 3600:.1f} h on {cores} cores "
-                  f"({args.size}x{args.size} px)")
+                print(f"train {workers} worker{'s' if workers > 1 else ' '} x {k} envs  "
+                      f"{t['tps']:8.1f} transitions/s   ideal {ideal:8.1f}   ratio {t['tps'] / ideal:.3f}  "
+                      f"(goal >= 0.8; vs n / env CPU {t['tps'] * cpu_s / min(workers, cores):.3f})"
+                      + (f";  learner CPU {t['learner_cpu_ms']:.3f} ms/transition" if workers > 1 else ""))
+            n_max = max(runs)
+            serial = runs[n_max]["learner_cpu_ms"] / 1e3
+            thread_s = r["env_thread_ms"] / 1e3
+            for n in sorted({cores, 16}) if n_max > 1 else ():
+                rate = 1.0 / (cpu_s / n + serial)
+                print(f"projection {n:2d} free cores ({n} workers x {k} envs): {rate:8.1f} transitions/s"
+                      f" = {rate * thread_s / n:.2f} of n / quiet env step, {rate * cpu_s / n:.2f} of "
+                      f"n / env CPU; 5e7 transitions in {5e7 / rate / 3600:.1f} h (learner "
+                      f"{serial * 1e3:.3f} ms/transition, from the {n_max}-worker run)")
+            print(f"5e7 transitions at the measured {n_max}-worker rate: "
+                  f"{5e7 / runs[n_max]['tps'] / 3600:.1f} h on {cores} cores (at this load)")
     own, children = peak_rss_mb()
-    print(f"peak RSS: this process {own:.0f} MB, largest child {children:.0f} MB")
+    print(f"peak RSS: this process {own:.0f} MB, largest child {children:.0f} MB; load average "
+          f"{load0:.2f} at start, {os.getloadavg()[0]:.2f} at end ({cores} cores)")
 
 
 if __name__ == "__main__":

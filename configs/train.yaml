@@ -8,6 +8,7 @@ train:
   seed: 0
   device: auto                 # torch device for PPO: auto | cpu | cuda | cuda:N
   vec_env: subproc             # subproc (spawned workers) | dummy (one process)
+  workers: 0                   # worker processes for subproc, n_envs split among them (0: one per usable core)
   checkpoint_every: 1000000    # transitions between checkpoints (rounded up to whole rollouts)
   keep_checkpoints: 0          # newest checkpoints kept (0: all)
   torch_threads: 1             # learner threads in PPO updates (0: torch default); rollouts use 1

@@ -1,8 +1,9 @@
 """PPO training of the adaptive frontend (paper, "Training Details", Table III): ``vo-rl train``.
 
 Stable-baselines3's PPO, unmodified, with :class:`vo_rl.rl.policy.PrivilegedCriticPolicy`, over
-``n_envs`` :class:`vo_rl.rl.env.FrontendEnv` in a ``SubprocVecEnv`` (start method ``spawn``; a
-``DummyVecEnv`` when ``n_envs == 1`` or ``vec_env: dummy``), wrapped in ``VecMonitor``. The
+``n_envs`` :class:`vo_rl.rl.env.FrontendEnv` in ``workers`` spawned processes, each stepping its
+group of envs per round trip (:class:`vo_rl.rl.vec.GroupedSubprocVecEnv`; a ``DummyVecEnv`` when
+``n_envs == 1`` or ``vec_env: dummy``), wrapped in ``VecMonitor``. The
 learning rate decays linearly from ``lr_start`` to ``lr_end`` over ``total_steps`` transitions.
 
 Run directory (``--out runs/NAME``), the contract that evaluation and export read::
@@ -39,6 +40,7 @@ from __future__ import annotations
 import dataclasses
 import datetime as _dt
 import json
+import os
 import pickle
 import re
 import shutil
@@ -55,7 +57,7 @@ import cv2
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.utils import LinearSchedule, set_random_seed
-from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
+from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
 from vo_data import atomic, lock
 from vo_data import store as vstore
@@ -67,12 +69,13 @@ from vo_rl.rl import env as venv
 from vo_rl.rl.callbacks import CheckpointOnRollout, RewardTermsLogger, RichProgress, TorchThreads
 from vo_rl.rl.env import EnvConfig, FrontendEnv
 from vo_rl.rl.policy import ACTIVATIONS, PrivilegedCriticPolicy
+from vo_rl.rl.vec import GroupedSubprocVecEnv
 from vo_rl.streams.splits import SplitConfig, TrajRef, resolve_split
 
 CHECKPOINT_RE = re.compile(r"ckpt_(\d+)_steps\.zip$")
 #: Config keys a --resume may change (they do not change what is learned).
-RESUMABLE_CHANGES = ("total_steps", "device", "vec_env", "torch_threads", "checkpoint_every",
-                     "keep_checkpoints")
+RESUMABLE_CHANGES = ("total_steps", "device", "vec_env", "workers", "torch_threads",
+                     "checkpoint_every", "keep_checkpoints")
 
 
 @dataclass(frozen=True)
@@ -135,6 +138,11 @@ class TrainConfig:
         seed: seed of torch, the action noise and every env stream.
         device: torch device for PPO ("auto", "cpu", "cuda", "cuda:1", ...).
         vec_env: "subproc" (spawned workers) or "dummy" (all envs in this process).
+        workers: worker processes for ``vec_env: subproc``; the ``n_envs`` envs are split into
+            that many groups, each process steps its group back to back and answers a step in one
+            round trip (:class:`vo_rl.rl.vec.GroupedSubprocVecEnv`). 0: one per usable core, at
+            most ``n_envs``. More envs than workers is what keeps every core busy: the learner's
+            forward then runs on ``n_envs`` observations at once (issue 13, docs/training.md).
         checkpoint_every: transitions between checkpoints (rounded up to whole rollouts).
         keep_checkpoints: how many newest checkpoints to keep (0: all).
         torch_threads: intra-op threads of the learner process during PPO updates (0: torch's
@@ -151,6 +159,7 @@ class TrainConfig:
     seed: int = 0
     device: str = "auto"
     vec_env: str = "subproc"
+    workers: int = 0
     checkpoint_every: int = 1_000_000
     keep_checkpoints: int = 0
     torch_threads: int = 1
@@ -164,6 +173,7 @@ class TrainConfig:
         check_range("n_envs", self.n_envs, 1, 100000)
         check_range("seed", self.seed, 0, 2**32 - 1)
         check_choice("vec_env", self.vec_env, ["subproc", "dummy"])
+        check_range("workers", self.workers, 0, self.n_envs)
         check_range("checkpoint_every", self.checkpoint_every, 1, 10**13)
         check_range("keep_checkpoints", self.keep_checkpoints, 0, 10**6)
         check_range("torch_threads", self.torch_threads, 0, 4096)
@@ -311,8 +321,21 @@ def make_vec_env(refs: Sequence[TrajRef], cfg: TrainConfig, encoder_dir: str, en
     subproc = cfg.vec_env == "subproc" and cfg.n_envs > 1
     fns = [partial(_make_env, list(refs), cfg.env, (cfg.seed, i, *stream_seed), encoder_dir,
                    encoder_id, subproc) for i in range(cfg.n_envs)]
-    vec = SubprocVecEnv(fns, start_method="spawn") if subproc else DummyVecEnv(fns)
+    if subproc:
+        vec = GroupedSubprocVecEnv(fns, n_workers(cfg), start_method="spawn")
+    else:
+        vec = DummyVecEnv(fns)
     return VecMonitor(vec)
+
+
+def usable_cores() -> int:
+    """CPU cores this process may run on (affinity mask where the OS has one)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def n_workers(cfg: TrainConfig) -> int:
+    """Worker processes of a subproc run: ``cfg.workers``, or one per usable core (<= n_envs)."""
+    return cfg.workers or max(1, min(usable_cores(), cfg.n_envs))
 
 
 # ----------------------------------------------------------------------------- training
