@@ -293,6 +293,47 @@ def evaluate(
 
 
 @app.command()
+def vio(
+    store: str = typer.Argument(..., help="Store with camera + IMU sequences (`vo-data convert` of "
+                                "EuRoC, TUM-VI or UZH-FPV)."),
+    trajectory: str = typer.Option(..., "--trajectory", help="Sequence key, e.g. EuRoC/cam0/MH_01_easy."),
+    policy: list[str] = typer.Option(["static:dataset"], "--policy", help="Frontend method (repeat): "
+                                     "static:dataset (the sequence's OpenVINS preset), static:NAME|"
+                                     "FAST,PATCH,RANSAC, or a `vo-rl pso` yaml; LABEL=SPEC names it."),
+    runs: int = typer.Option(1, "--runs", min=1, help="Runs per method (the paper: 10)."),
+    init: str = typer.Option("rest", "--init", help="rest (static start: gravity attitude, gyro bias) "
+                             "or gt (pose and velocity from ground truth at the first keyframe)."),
+    keyframe_hz: float = typer.Option(10.0, "--keyframe-hz", help="Keyframe rate (states of the smoother)."),
+    lag_s: float = typer.Option(2.0, "--lag-s", help="Fixed-lag smoother window, seconds."),
+    frames: int = typer.Option(None, "--frames", min=2, help="Only the first N images (default: all)."),
+    out: str = typer.Option("results/vio", "--out", help="Output folder: <method>.tum, <method>.png, vio.json."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Frontend + GTSAM mono-inertial VIO per method: ATE (SE(3) Umeyama), frontend runtime
+    (measured, modelled), share of frames with N_fts < 8 / < 20; TUM trajectories and plots."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from vo_rl.vio.estimator import VioConfig
+    from vo_rl.vio.run import run_vio
+
+    cfg = VioConfig(init=init, keyframe_hz=keyframe_hz, lag_s=lag_s)
+    rep = run_vio(store, trajectory, list(policy), runs, cfg, out, frames, progress=not quiet)
+    t = Table(title=f"{trajectory}: {rep['frames']} frames, {runs} run(s)")
+    for c in ("method", "ATE mean [m]", "ATE median [m]", "frontend [ms]", "model [ms]", "N_fts<8",
+              "N_fts<20", "VIO step [ms]"):
+        t.add_column(c)
+    for label, m in rep["methods"].items():
+        s = m["summary"]
+        t.add_row(label, f"{s['ate_m']['mean']:.4f}", f"{s['ate_m']['median']:.4f}",
+                  f"{s['frontend_ms']['mean']:.2f}", f"{s['frontend_model_ms']['mean']:.3f}",
+                  f"{s['frac_nfts_below_8']['mean']:.3f}", f"{s['frac_nfts_below_20']['mean']:.3f}",
+                  f"{s['vio_step_ms']['mean']:.1f}")
+    Console().print(t)
+    print(f"{out}: vio.json, " + ", ".join(f"{k}.tum, {k}.png" for k in rep["methods"]))
+
+
+@app.command()
 def export(
     run_dir: str = typer.Argument(..., help="Run directory written by `vo-rl train`."),
     format: str = typer.Option("onnx", "--format", help="onnx (onnxruntime) or torchscript (torch.jit.load)."),

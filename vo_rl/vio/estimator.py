@@ -19,9 +19,12 @@ every image):
 
 Initialisation (``init``):
 
-- ``rest``: the first ``rest_window_s`` of IMU must be static (accelerometer norm within
-  ``rest_accel_tol`` of g and gyro below ``rest_gyro_tol``): attitude from the mean specific force
-  (roll and pitch; yaw = 0), gyro bias = mean gyro, velocity 0.
+- ``rest``: the IMU up to the first image must look static (accelerometer norm within
+  ``rest_accel_tol`` of g, gyro within ``rest_gyro_tol`` of its mean) and, as the IMU cannot tell
+  rest from constant velocity, the tracks must barely move between the first two images (median
+  disparity below ``rest_max_disparity_px``, checked by :meth:`Vio.check_static`, as OpenVINS's
+  static initialiser uses disparity): attitude from the mean specific force (roll and pitch;
+  yaw = 0), gyro bias = mean gyro, velocity 0.
 - ``gt``: pose and velocity from the ground truth at the first keyframe (for sequences that start
   in motion; this uses ground truth and is reported as such).
 
@@ -40,6 +43,10 @@ from vo_data.datasets.sequence import ImuNoise
 from vo_data.errors import UserError
 
 INITS = ("rest", "gt")
+# ISAM2 factorisation and smart-factor linearisation per ``VioConfig.solver``. "qr" survives long
+# IMU-only stretches (no features for longer than the window), where Cholesky on the Hessian form
+# reports an indeterminate system; it costs about 2.3x per keyframe (docs/vio.md).
+SOLVERS = {"qr": ("QR", "JACOBIAN_Q"), "cholesky": ("CHOLESKY", "HESSIAN")}
 
 
 @dataclass(frozen=True)
@@ -61,8 +68,12 @@ class VioConfig:
     prior_bias_gyro_sigma: float = 0.01
     imu_noise_scale: float = 1.0
     integration_sigma: float = 1e-4
+    rest_max_disparity_px: float = 0.3
+    solver: str = "qr"
 
     def __post_init__(self) -> None:
+        if self.solver not in SOLVERS:
+            raise UserError(f"solver {self.solver!r}; expected one of {tuple(SOLVERS)}")
         if self.init not in INITS:
             raise UserError(f"--init {self.init!r}; expected one of {INITS}")
         if not (0 < self.keyframe_hz <= 100) or self.lag_s * self.keyframe_hz < 4:
@@ -135,7 +146,8 @@ class Vio:
         self.meas_noise = gtsam.noiseModel.Isotropic.Sigma(2, config.pixel_sigma / f)
         sp = gtsam.SmartProjectionParams()
         sp.setDegeneracyMode(gtsam.DegeneracyMode.ZERO_ON_DEGENERACY)
-        sp.setLinearizationMode(gtsam.LinearizationMode.HESSIAN)
+        factorization, linearization = SOLVERS[config.solver]
+        sp.setLinearizationMode(getattr(gtsam.LinearizationMode, linearization))
         sp.setLandmarkDistanceThreshold(config.landmark_max_m)
         sp.setDynamicOutlierRejectionThreshold(config.outlier_px / f)
         sp.setRankTolerance(1e-9)
@@ -145,6 +157,7 @@ class Vio:
         ip.relinearizeSkip = 1
         ip.cacheLinearizedFactors = False
         ip.findUnusedFactorSlots = False
+        ip.setFactorization(factorization)
         self.smoother = gtsam.IncrementalFixedLagSmoother(config.lag_s, ip)
         self.kf_t: list[int] = []          # keyframe stamps on the IMU clock, ns
         self.tracks: dict[int, list[tuple[int, np.ndarray]]] = {}
@@ -206,6 +219,15 @@ class Vio:
         bias = g.imuBias.ConstantBias(np.zeros(3), w.mean(0))
         self.notes.append(f"initialised from rest ({int(win.sum())} IMU samples: gravity attitude, gyro bias)")
         return g.Pose3(g.Rot3(R), np.zeros(3)), np.zeros(3), bias
+
+    def check_static(self, disparity_px: float) -> None:
+        """``init = "rest"``: the median track disparity between the first two images must stay
+        below ``rest_max_disparity_px``."""
+        if self.cfg.init == "rest" and disparity_px > self.cfg.rest_max_disparity_px:
+            raise UserError(f"--init rest: the camera is not static at the start (median disparity "
+                            f"{disparity_px:.1f} px between the first two images > "
+                            f"{self.cfg.rest_max_disparity_px:g} px); expected a sequence starting at "
+                            "rest, or --init gt")
 
     # ------------------------------------------------------------------ frames
     def add_frame(self, cam_stamp_ns: int, ids: np.ndarray, pts_px: np.ndarray) -> bool:

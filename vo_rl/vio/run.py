@@ -87,15 +87,26 @@ def run_once(seq: Sequence, params, vio_cfg: VioConfig = VioConfig(), frontend_c
     vio = Vio(seq.camera, seq.noise, seq.imu_stamp_ns, seq.gyro, seq.accel, vio_cfg,
               (seq.gt_stamp_ns, seq.gt_T, seq.gt_v))
     n = len(seq.stamp_ns) if frames is None else min(frames, len(seq.stamp_ns))
+    first = 0
+    if vio_cfg.init == "gt":  # start at the first image inside the ground truth (after the pickup)
+        on_imu_clock = seq.stamp_ns + int(round(seq.camera.time_offset_s * 1e9))
+        first = int(np.searchsorted(on_imu_clock, seq.gt_stamp_ns[0]))
+        if first >= n - 1:
+            raise UserError(f"{seq.key}: ground truth starts after the last image used; expected --init rest")
     chunk = seq.images.chunks[0]
     total_s, tracked, counters = [], [], []
-    for start in range(0, n, chunk):
+    for start in range(first - first % chunk, n, chunk):
         block = seq.images[start:min(start + chunk, n)]
         for j, img in enumerate(block):
+            if start + j < first:
+                continue
             r = fe.update(img, params)
             total_s.append(r.timings_s["total"])
             tracked.append(r.n_tracked if not r.detected_on_current else r.n_features)
             counters.append((r.n_klt, params.patch_size, r.n_ransac, r.N_ransac))
+            if len(total_s) == 2:  # the first pair of images: is the start static?
+                flow = np.linalg.norm(r.pts - r.prev_pts, axis=1)
+                vio.check_static(float(np.median(flow)) if len(flow) else 0.0)
             vio.add_frame(int(seq.stamp_ns[start + j]), r.ids, r.pts)
         if progress is not None:
             progress(len(block))
@@ -110,3 +121,100 @@ def run_once(seq: Sequence, params, vio_cfg: VioConfig = VioConfig(), frontend_c
     return RunResult(res, a, float(np.mean(total_s)) * 1e3, float(model_us.mean()) * 1e-3,
                      float((tr < 8).mean()), float((tr < 20).mean()),
                      float(res.step_s.mean()) * 1e3, n)
+
+
+# ----------------------------------------------------------------------------- `vo-rl vio`
+def resolve_params(spec: str, dataset: str):
+    """(label, FrontendParams) of a ``--policy``: ``static:dataset`` (the sequence's OpenVINS
+    preset), any ``static:NAME`` / PSO yaml that ``vo-rl evaluate`` accepts.
+
+    Raises:
+        UserError: an RL run directory (the policy is not yet run inside the VIO loop).
+    """
+    from vo_rl.evaluation.evaluate import parse_method
+
+    if spec in ("static:dataset", "dataset"):
+        spec = f"{DATASET_PRESETS[dataset]}=static:{DATASET_PRESETS[dataset]}"
+    m = parse_method(spec)
+    if m.kind == "rl":
+        raise UserError(f"--policy {spec}: RL policies are not run inside the VIO yet; expected "
+                        "static:NAME (e.g. static:dataset) or a `vo-rl pso` yaml")
+    return m.run, m.params
+
+
+def summarise(runs: list[RunResult]) -> dict:
+    """Mean and median over runs of each figure (the paper's Table V columns)."""
+    cols = {"ate_m": [r.ate.rmse_m for r in runs], "frontend_ms": [r.frontend_ms_mean for r in runs],
+            "frontend_model_ms": [r.frontend_model_ms_mean for r in runs],
+            "frac_nfts_below_8": [r.frac_below_8 for r in runs],
+            "frac_nfts_below_20": [r.frac_below_20 for r in runs],
+            "vio_step_ms": [r.vio_step_ms_mean for r in runs]}
+    return {k: {"mean": float(np.mean(v)), "median": float(np.median(v))} for k, v in cols.items()}
+
+
+def plot_trajectory(path: Path, seq: Sequence, run: RunResult, title: str) -> Path:
+    """Top view (x-y) and height over time of the aligned estimate against the ground truth."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from vo_data import atomic
+
+    est = run.ate.alignment.apply(run.vio.T_world_body[:, :3, 3])
+    gt = seq.gt_T[:, :3, 3]
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4.5))
+    ax[0].plot(gt[:, 0], gt[:, 1], "k-", lw=1.5, label="ground truth")
+    ax[0].plot(est[:, 0], est[:, 1], "C1-", lw=1, label=f"VIO (ATE {run.ate.rmse_m * 100:.1f} cm)")
+    ax[0].set_xlabel("x [m]"), ax[0].set_ylabel("y [m]"), ax[0].axis("equal"), ax[0].legend()
+    t0 = seq.gt_stamp_ns[0]
+    ax[1].plot((seq.gt_stamp_ns - t0) * 1e-9, gt[:, 2], "k-", lw=1.5, label="ground truth")
+    ax[1].plot((run.vio.stamp_ns - t0) * 1e-9, est[:, 2], "C1-", lw=1, label="VIO")
+    ax[1].set_xlabel("t [s]"), ax[1].set_ylabel("z [m]"), ax[1].legend()
+    fig.suptitle(title)
+    fig.tight_layout()
+    with atomic.atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def run_vio(url: str, key: str, policies: list[str], runs: int, vio_cfg: VioConfig, out: str | Path,
+            frames: int | None = None, progress: bool = True) -> dict:
+    """``vo-rl vio``: every method ``runs`` times; writes per method the first run's TUM trajectory
+    (``<label>.tum``) and plot (``<label>.png``), and ``vio.json`` with every run and the summary."""
+    import json
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from vo_data import atomic
+    from vo_rl.evaluation.ate import write_tum
+
+    if runs < 1:
+        raise UserError(f"--runs {runs}: expected at least 1")
+    seq = load_sequence(url, key)
+    methods = [resolve_params(p, seq.dataset) for p in policies]
+    out = Path(out)
+    n = len(seq.stamp_ns) if frames is None else min(frames, len(seq.stamp_ns))
+    report = {"store": url, "trajectory": key, "dataset": seq.dataset, "frames": n, "runs": runs,
+              "vio": {k: getattr(vio_cfg, k) for k in vio_cfg.__dataclass_fields__}, "methods": {}}
+    with Progress(TextColumn("vio {task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("frames"),
+                  TimeRemainingColumn(), disable=not progress, transient=True) as bar:
+        for label, params in methods:
+            task = bar.add_task(label, total=n * runs)
+            results = [run_once(seq, params, vio_cfg, progress=lambda k: bar.advance(task, k), frames=n)
+                       for _ in range(runs)]
+            first = results[0]
+            write_tum(out / f"{label}.tum", first.vio.stamp_ns, first.vio.T_world_body)
+            plot_trajectory(out / f"{label}.png", seq, first, f"{key} - {label}")
+            report["methods"][label] = {
+                "params": {"fast_threshold": params.fast_threshold, "patch_size": params.patch_size,
+                           "ransac_px": params.ransac_px},
+                "summary": summarise(results), "init": first.vio.notes,
+                "runs": [{"ate_m": r.ate.rmse_m, "frontend_ms": r.frontend_ms_mean,
+                          "frontend_model_ms": r.frontend_model_ms_mean, "frac_nfts_below_8": r.frac_below_8,
+                          "frac_nfts_below_20": r.frac_below_20, "vio_step_ms": r.vio_step_ms_mean,
+                          "keyframes": int(len(r.vio.stamp_ns)), "ate_poses": int(len(r.ate.i_est))}
+                         for r in results]}
+    atomic.write_json(out / "vio.json", report, indent=1)
+    return report
