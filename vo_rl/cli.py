@@ -333,6 +333,33 @@ def vio(
     print(f"{out}: vio.json, " + ", ".join(f"{k}.tum, {k}.png" for k in rep["methods"]))
 
 
+@app.command("evaluate-vio")
+def evaluate_vio(
+    store: str = typer.Argument(..., help="Store with camera + IMU sequences."),
+    trajectory: list[str] = typer.Option(None, "--trajectory", help="Sequence key (repeat); default: "
+                                         "every camera + IMU sequence of STORE."),
+    policy: list[str] = typer.Option(["static:dataset"], "--policy", help="Frontend method (repeat), as "
+                                     "for `vo-rl vio`."),
+    runs: int = typer.Option(10, "--runs", min=1, help="Runs per method and sequence (the paper: 10)."),
+    init: str = typer.Option("rest", "--init", help="rest or gt (as for `vo-rl vio`)."),
+    frames: int = typer.Option(None, "--frames", min=2, help="Only the first N images of each sequence."),
+    out: str = typer.Option("results/vio", "--out", help="Output folder: table_vio.md/csv, one folder "
+                            "per sequence (TUM trajectories, plots, vio.json)."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """The paper's Table V: ATE and frontend runtime (mean/median over runs), N_fts < 8 and < 20,
+    each averaged over the sequences with equal weight; writes table_vio.md and table_vio.csv."""
+    from vo_rl.vio.estimator import VioConfig
+    from vo_rl.vio.run import evaluate_vio as run
+
+    res = run(store, list(trajectory or []), list(policy), runs, VioConfig(init=init), out, frames,
+              progress=not quiet)
+    from pathlib import Path
+
+    print(Path(res["table_md"]).read_text(), end="")
+    print(f"{out}: table_vio.md, table_vio.csv, " + ", ".join(k.replace("/", "_") + "/" for k in res["sequences"]))
+
+
 @app.command()
 def export(
     run_dir: str = typer.Argument(..., help="Run directory written by `vo-rl train`."),

@@ -205,6 +205,9 @@ def convert_real(raw: str | Path, store_url: str | Path, config: RealConvertConf
                         "sequence folder names")
     with store.writer_lock(url):  # one writer per store, held until the last write
         root = store.create_store(url)
+        for t, key in zip(tasks, keys):  # a clash with what the store holds is refused before any write
+            finished_frames(root, key, STAGE, stage_config(config, t.fmt), f"{url}/{key}", DONE,
+                            "use a new store to convert differently")
         store.require_parents(root, keys)
         totals = [image_count(t.fmt, t.path) for t in tasks]
         return run_stage(convert_sequence, tasks, totals, stage=STAGE, done=DONE, store_url=url,

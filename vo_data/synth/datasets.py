@@ -28,6 +28,8 @@ from vo_data.synth.fixture import SYNTH_VERSION, fixture
 from vo_data.datasets.writers import uzh_calib_path
 from vo_data.synth.imu import Rig, synth_imu
 from vo_data.synth.scene import render_view
+from vo_data.lock import writer_lock
+from vo_data.progress import progress_bar
 from vo_data.synth.writer import RECORD_DIR, SynthReport, already_written, commit, drop_leftovers
 
 IMU_MARGIN_S = 0.1  # the IMU starts this much before the first image and ends as much after
@@ -156,9 +158,14 @@ def write_dataset_synth(out_root: Path, cfg: DatasetSynthConfig, progress: bool 
     Raises:
         UserError: a sequence folder exists with other parameters and ``cfg.overwrite`` is false.
     """
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     out_root = Path(out_root)
+    # one writer per OUT_ROOT, as for the TartanAir fixtures (the lock lives with the records)
+    with writer_lock(out_root / RECORD_DIR, "raw root's record folder"):
+        return _write_locked(out_root, cfg, progress)
+
+
+def _write_locked(out_root: Path, cfg: DatasetSynthConfig, progress: bool) -> SynthReport:
     report = SynthReport()
     todo = []
     for i in range(cfg.sequences):
@@ -169,8 +176,7 @@ def write_dataset_synth(out_root: Path, cfg: DatasetSynthConfig, progress: bool 
         else:
             todo.append((i, final, record))
     out_root.mkdir(parents=True, exist_ok=True)
-    with Progress(TextColumn("[bold]synth {task.description}"), BarColumn(), MofNCompleteColumn(),
-                  TextColumn("frames"), TimeRemainingColumn(), disable=not progress) as bar:
+    with progress_bar(f"synth {cfg.format}", unit="frames", enabled=progress) as bar:
         task = bar.add_task(cfg.format, total=len(todo) * frame_count(cfg))
         for i, final, record in todo:
             drop_leftovers(final)

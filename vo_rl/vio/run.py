@@ -53,11 +53,12 @@ def load_sequence(url: str, key: str) -> Sequence:
     if not vstore.is_camera_imu(g):
         raise UserError(f"{url}/{key}: not a camera + IMU sequence (kind {g.attrs.get('kind')!r}); expected "
                         "one converted from EuRoC, TUM-VI or UZH-FPV")
-    gt_v = g["gt/v_world_m_s"][:] if "gt/v_world_m_s" in g else None
-    return Sequence(key, g.attrs["dataset"], g["images/nominal"], g["stamp_ns"][:],
+    read = vstore.read_frames  # checked reads: a missing or corrupt chunk is one line
+    gt_v = read(g["gt/v_world_m_s"]) if "gt/v_world_m_s" in g else None
+    return Sequence(key, g.attrs["dataset"], g["images/nominal"], read(g["stamp_ns"]),
                     CameraModel.from_attrs(g.attrs["camera_model"]), ImuNoise.from_attrs(g.attrs["imu"]),
-                    g["imu/stamp_ns"][:], g["imu/gyro_rad_s"][:], g["imu/accel_m_s2"][:],
-                    g["gt/stamp_ns"][:], g["gt/T_world_body"][:], gt_v)
+                    read(g["imu/stamp_ns"]), read(g["imu/gyro_rad_s"]), read(g["imu/accel_m_s2"]),
+                    read(g["gt/stamp_ns"]), read(g["gt/T_world_body"]), gt_v)
 
 
 @dataclass
@@ -96,7 +97,7 @@ def run_once(seq: Sequence, params, vio_cfg: VioConfig = VioConfig(), frontend_c
     chunk = seq.images.chunks[0]
     total_s, tracked, counters = [], [], []
     for start in range(first - first % chunk, n, chunk):
-        block = seq.images[start:min(start + chunk, n)]
+        block = vstore.read_frames(seq.images, start, min(start + chunk, n))
         for j, img in enumerate(block):
             if start + j < first:
                 continue
@@ -185,21 +186,21 @@ def run_vio(url: str, key: str, policies: list[str], runs: int, vio_cfg: VioConf
     (``<label>.tum``) and plot (``<label>.png``), and ``vio.json`` with every run and the summary."""
     import json
 
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    from vo_data.progress import progress_bar
 
     from vo_data import atomic
     from vo_rl.evaluation.ate import write_tum
 
     if runs < 1:
         raise UserError(f"--runs {runs}: expected at least 1")
+    atomic.check_output(out, "dir", "--out")  # before any compute
     seq = load_sequence(url, key)
     methods = [resolve_params(p, seq.dataset) for p in policies]
     out = Path(out)
     n = len(seq.stamp_ns) if frames is None else min(frames, len(seq.stamp_ns))
     report = {"store": url, "trajectory": key, "dataset": seq.dataset, "frames": n, "runs": runs,
               "vio": {k: getattr(vio_cfg, k) for k in vio_cfg.__dataclass_fields__}, "methods": {}}
-    with Progress(TextColumn("vio {task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("frames"),
-                  TimeRemainingColumn(), disable=not progress, transient=True) as bar:
+    with progress_bar("vio", unit="frames", enabled=progress) as bar:
         for label, params in methods:
             task = bar.add_task(label, total=n * runs)
             results = [run_once(seq, params, vio_cfg, progress=lambda k: bar.advance(task, k), frames=n)
@@ -218,3 +219,51 @@ def run_vio(url: str, key: str, policies: list[str], runs: int, vio_cfg: VioConf
                          for r in results]}
     atomic.write_json(out / "vio.json", report, indent=1)
     return report
+
+
+# ----------------------------------------------------------------------------- `vo-rl evaluate-vio`
+TABLE_COLUMNS = (("ate_m", "mean", "ATE mean [m]"), ("ate_m", "median", "ATE median [m]"),
+                 ("frontend_ms", "mean", "runtime mean [ms]"), ("frontend_ms", "median", "runtime median [ms]"),
+                 ("frac_nfts_below_8", "mean", "N_fts < 8"), ("frac_nfts_below_20", "mean", "N_fts < 20"))
+
+
+def evaluate_vio(url: str, keys: list[str] | None, policies: list[str], runs: int, vio_cfg: VioConfig,
+                 out: str | Path, frames: int | None = None, progress: bool = True) -> dict:
+    """Table V: :func:`run_vio` per sequence (``keys``; default every camera + IMU sequence of the
+    store), then each column averaged over the sequences with equal weight (the paper's
+    weighting). Writes ``OUT/<sequence>/...`` (as ``vo-rl vio``), ``table_vio.md``, ``table_vio.csv``."""
+    import csv
+    import io
+
+    from vo_data import atomic
+
+    atomic.check_output(out, "dir", "--out")
+    root = vstore.open_store(url)
+    if not keys:
+        keys = [k for k in vstore.list_trajectories(root) if vstore.is_camera_imu(root[k])]
+        if not keys:
+            raise UserError(f"{url}: no camera + IMU sequences; expected one converted from EuRoC, "
+                            "TUM-VI or UZH-FPV")
+    out = Path(out)
+    per_seq = {k: run_vio(url, k, policies, runs, vio_cfg, out / k.replace("/", "_"), frames, progress)
+               for k in keys}
+    methods = list(next(iter(per_seq.values()))["methods"])
+    rows = []
+    for m in methods:
+        row = {"method": m}
+        for col, stat, head in TABLE_COLUMNS:
+            row[head] = float(np.mean([per_seq[k]["methods"][m]["summary"][col][stat] for k in keys]))
+        rows.append(row)
+    heads = ["method"] + [h for _, _, h in TABLE_COLUMNS]
+    md = [f"Table V: {len(keys)} sequence(s) of {url}, {runs} run(s) each, sequences weighted equally",
+          "", "| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
+    for r in rows:
+        md.append("| " + " | ".join([r["method"]] + [f"{r[h]:.4f}" if "ATE" in h or "N_fts" in h else f"{r[h]:.2f}"
+                                                     for h in heads[1:]]) + " |")
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=heads)
+    w.writeheader()
+    w.writerows(rows)
+    atomic.write_text(out / "table_vio.md", "\n".join(md) + "\n")
+    atomic.write_text(out / "table_vio.csv", buf.getvalue())
+    return {"sequences": keys, "rows": rows, "table_md": str(out / "table_vio.md")}

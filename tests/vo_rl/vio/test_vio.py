@@ -125,3 +125,34 @@ def test_cli_bad_inputs_one_line(euroc, fixture_store, tmp_path, monkeypatch, ca
     assert code == 2 and len(err) == 1 and "not a camera + IMU sequence" in err[0]
     code, err = run("vio", euroc, "--trajectory", EUROC_KEY, "--init", "sideways", "--out", str(tmp_path))
     assert code == 2 and len(err) == 1 and "--init 'sideways'" in err[0]
+
+
+def test_evaluate_vio_table_weights_sequences_equally(euroc, uzh, tmp_path):
+    """Two sequences (EuRoC and UZH-FPV fixtures converted into one store): the table's columns
+    are the plain means of the per-sequence figures read back from each vio.json (equal weights)."""
+    import csv
+    from pathlib import Path
+
+    from typer.testing import CliRunner
+
+    from vo_data.stages.convert_real import convert_real
+    from vo_rl.cli import app
+
+    both = str(tmp_path / "both.zarr")
+    for url in (euroc, uzh):
+        assert not convert_real(Path(url).parent / "raw", both, show_progress=False).failures
+    out = tmp_path / "t5"
+    res = CliRunner().invoke(app, ["evaluate-vio", both, "--out", str(out), "--quiet", "--frames", "45",
+                                   "--runs", "2", "--init", "gt", "--policy", "f25=static:25,15,2.0"])
+    assert res.exit_code == 0, res.output
+    rows = list(csv.DictReader((out / "table_vio.csv").open()))
+    assert [r["method"] for r in rows] == ["f25"]
+    per = []
+    for key in (EUROC_KEY, UZH_KEY):
+        runs = json.loads((out / key.replace("/", "_") / "vio.json").read_text())["methods"]["f25"]["runs"]
+        assert len(runs) == 2 and runs[0]["ate_m"] == runs[1]["ate_m"]  # a static method is deterministic
+        per.append(runs)
+    assert float(rows[0]["ATE mean [m]"]) == pytest.approx(np.mean([r[0]["ate_m"] for r in per]))
+    assert float(rows[0]["N_fts < 20"]) == pytest.approx(
+        np.mean([np.mean([x["frac_nfts_below_20"] for x in r]) for r in per]))
+    assert "| f25 |" in (out / "table_vio.md").read_text()
