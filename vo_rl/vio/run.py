@@ -19,10 +19,12 @@ from vo_data import store as vstore
 from vo_data.datasets.camera import CameraModel
 from vo_data.datasets.sequence import ImuNoise
 from vo_data.errors import UserError
+from vo_data.lock import check_output_dir, writer_lock
+from vo_rl.baselines import presets
 from vo_rl.evaluation.ate import AteResult, ate
 from vo_rl.vio.estimator import Vio, VioConfig, VioResult
 
-PRESET_DIR = Path(__file__).resolve().parents[2] / "configs" / "frontend"
+PRESET_DIR = presets.PRESET_DIR  # the packaged configs/frontend/
 #: The OpenVINS frontend preset of each dataset (configs/frontend/<name>.yaml).
 DATASET_PRESETS = {"euroc": "euroc", "tumvi": "tum_vi", "uzhfpv": "uzhfpv_indoor"}
 
@@ -95,6 +97,10 @@ def run_once(seq: Sequence, params, vio_cfg: VioConfig = VioConfig(), frontend_c
         if first >= n - 1:
             raise UserError(f"{seq.key}: ground truth starts after the last image used; expected --init rest")
     chunk = seq.images.chunks[0]
+    # one untimed update on a throwaway frontend first: the measured runtime excludes numba's
+    # compilation / cache loading of the first call in a process
+    KLTFrontend(frontend_config, seq.camera.K, seq.camera.undistort).update(
+        vstore.read_frames(seq.images, first, first + 1)[0], params)
     total_s, tracked, counters = [], [], []
     for start in range(first - first % chunk, n, chunk):
         block = vstore.read_frames(seq.images, start, min(start + chunk, n))
@@ -184,16 +190,19 @@ def run_vio(url: str, key: str, policies: list[str], runs: int, vio_cfg: VioConf
             frames: int | None = None, progress: bool = True) -> dict:
     """``vo-rl vio``: every method ``runs`` times; writes per method the first run's TUM trajectory
     (``<label>.tum``) and plot (``<label>.png``), and ``vio.json`` with every run and the summary."""
-    import json
-
-    from vo_data.progress import progress_bar
-
-    from vo_data import atomic
-    from vo_rl.evaluation.ate import write_tum
-
     if runs < 1:
         raise UserError(f"--runs {runs}: expected at least 1")
-    atomic.check_output(out, "dir", "--out")  # before any compute
+    check_output_dir(out, "--out")  # before any compute
+    with writer_lock(out, "results directory"):  # one writer per output folder
+        return _run_vio(url, key, policies, runs, vio_cfg, Path(out), frames, progress)
+
+
+def _run_vio(url: str, key: str, policies: list[str], runs: int, vio_cfg: VioConfig, out: Path,
+             frames: int | None, progress: bool) -> dict:
+    from vo_data import atomic
+    from vo_data.progress import progress_bar
+    from vo_rl.evaluation.ate import write_tum
+
     seq = load_sequence(url, key)
     methods = [resolve_params(p, seq.dataset) for p in policies]
     out = Path(out)
@@ -237,7 +246,7 @@ def evaluate_vio(url: str, keys: list[str] | None, policies: list[str], runs: in
 
     from vo_data import atomic
 
-    atomic.check_output(out, "dir", "--out")
+    check_output_dir(out, "--out")
     root = vstore.open_store(url)
     if not keys:
         keys = [k for k in vstore.list_trajectories(root) if vstore.is_camera_imu(root[k])]
@@ -245,8 +254,9 @@ def evaluate_vio(url: str, keys: list[str] | None, policies: list[str], runs: in
             raise UserError(f"{url}: no camera + IMU sequences; expected one converted from EuRoC, "
                             "TUM-VI or UZH-FPV")
     out = Path(out)
-    per_seq = {k: run_vio(url, k, policies, runs, vio_cfg, out / k.replace("/", "_"), frames, progress)
-               for k in keys}
+    with writer_lock(out, "results directory"):
+        per_seq = {k: run_vio(url, k, policies, runs, vio_cfg, out / k.replace("/", "_"), frames, progress)
+                   for k in keys}
     methods = list(next(iter(per_seq.values()))["methods"])
     rows = []
     for m in methods:
