@@ -1,9 +1,8 @@
-"""ATE: our Umeyama alignment and RMSE against a known transform and against evo (GPL-3.0, a
-test-only dependency), TUM output read back by evo, nearest-stamp association."""
+"""ATE: our Umeyama alignment and RMSE against a known transform and against an independent
+Kabsch alignment (scipy's ``Rotation.align_vectors``), TUM output parsed back with plain numpy,
+nearest-stamp association."""
 
 from __future__ import annotations
-
-import copy
 
 import numpy as np
 import pytest
@@ -35,43 +34,33 @@ def test_umeyama_recovers_a_known_rigid_transform():
     assert np.linalg.det(umeyama(flat, flat[:, [1, 0, 2]]).R) == pytest.approx(1.0)
 
 
-def test_ate_matches_evo():
-    evo_traj = pytest.importorskip("evo.core.trajectory")
-    from evo.core import metrics, sync
-
+def test_ate_matches_an_independent_alignment():
     t, xyz = _trajectory()
-    q = Rotation.from_euler("z", t[:, None]).as_quat(scalar_first=True)
     G = Rotation.from_euler("zyx", [0.7, 0.1, -0.2])
     noise = np.random.default_rng(0).normal(0, 0.01, xyz.shape)
     est_xyz = G.apply(xyz) + [1, 2, 3] + noise
-    est_q = (G * Rotation.from_quat(q, scalar_first=True)).as_quat(scalar_first=True)
-    ref = evo_traj.PoseTrajectory3D(positions_xyz=xyz, orientations_quat_wxyz=q, timestamps=t)
-    est = evo_traj.PoseTrajectory3D(positions_xyz=est_xyz, orientations_quat_wxyz=est_q, timestamps=t + 0.002)
-    ref_a, est_a = sync.associate_trajectories(ref, est, max_diff=0.01)
-    est_al = copy.deepcopy(est_a)
-    est_al.align(ref_a, correct_scale=False)
-    ape = metrics.APE(metrics.PoseRelation.translation_part)
-    ape.process_data((ref_a, est_al))
-    theirs = ape.get_statistic(metrics.StatisticsType.rmse)
+    # Kabsch through scipy: the rotation taking centred estimates onto centred ground truth
+    r, _ = Rotation.align_vectors(xyz - xyz.mean(0), est_xyz - est_xyz.mean(0))
+    aligned = r.apply(est_xyz - est_xyz.mean(0)) + xyz.mean(0)
+    theirs = float(np.sqrt(np.mean(np.sum((aligned - xyz) ** 2, axis=1))))
     t_ns = np.round(t * 1e9).astype(np.int64)
-    ours = ate(t_ns + 2_000_000, est_xyz, t_ns, xyz, max_diff_ns=10_000_000)
+    ours = ate(t_ns + 2_000_000, est_xyz, t_ns, xyz, max_diff_ns=10_000_000)  # 2 ms stamp offset
     assert ours.rmse_m == pytest.approx(theirs, rel=1e-9)
     assert 0.01 < ours.rmse_m < 0.03
 
 
-def test_tum_file_reads_back_in_evo(tmp_path):
-    file_interface = pytest.importorskip("evo.tools.file_interface")
+def test_tum_file_parses_back(tmp_path):
     t, xyz = _trajectory(20)
     R = Rotation.from_euler("zyx", np.c_[t, 0.1 * t, -0.2 * t]).as_matrix()
     stamps = 1403636579763555584 + np.arange(20, dtype=np.int64) * 50_000_000
     path = write_tum(tmp_path / "est.tum", stamps, se3(R, xyz))
-    back = file_interface.read_tum_trajectory_file(str(path))
-    np.testing.assert_allclose(back.positions_xyz, xyz, atol=1e-12)
-    np.testing.assert_allclose(back.timestamps, stamps / 1e9, rtol=0, atol=1e-6)
-    np.testing.assert_allclose(Rotation.from_quat(back.orientations_quat_wxyz, scalar_first=True).as_matrix(),
-                               R, atol=1e-12)
-    first = path.read_text().splitlines()[1].split()[0]
-    assert first == "1403636579.763555584"  # exact, from the integer nanoseconds
+    rows = [line.split() for line in path.read_text().splitlines() if line and not line.startswith("#")]
+    back = np.array([[float(v) for v in r[1:]] for r in rows])      # tx ty tz qx qy qz qw
+    np.testing.assert_allclose(back[:, :3], xyz, atol=1e-12)
+    np.testing.assert_allclose(Rotation.from_quat(back[:, 3:]).as_matrix(), R, atol=1e-12)
+    secs = [int(r[0].split(".")[0]) * 10**9 + int(r[0].split(".")[1].ljust(9, "0")) for r in rows]
+    assert secs == stamps.tolist()                                  # exact, from the integer nanoseconds
+    assert rows[0][0] == "1403636579.763555584"
 
 
 def test_associate_nearest_within_tolerance():
