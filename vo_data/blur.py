@@ -12,8 +12,8 @@ No I/O. Two steps, kept apart ("sample, then apply"):
 
 OpenCV has no spatially varying line-integral filter (``filter2D`` applies one kernel to the whole
 image), so the integral is written here as ``n`` look-ups with ``cv2.remap``, one per tap,
-accumulated in place on a float32 image; ``n`` is the smallest count that keeps consecutive taps
-under half a pixel apart for the fastest pixel. What is not a ``remap`` (the exact 8-bit encode,
+accumulated in place on a float32 image, tile by tile; ``n`` is the smallest count that keeps
+consecutive taps under half a pixel apart for the tile's fastest pixel. What is not a ``remap`` (the exact 8-bit encode,
 the flow inversion's validity test, combining the two halves of the motion) runs as compiled
 passes (:mod:`vo_data.blur_kernels`).
 """
@@ -36,8 +36,8 @@ MAX_TAP_SPACING_PX = 0.5
 INVERT_ITERATIONS = 1
 INVERT_TOL_PX = 0.25
 
-#: Working set per OpenCV thread that keeps one band of the blur in a core's L2 cache, bytes.
-_BAND_BYTES = 1 << 20
+#: Side of the tiles of :func:`motion_blur_linear` that each pick their own tap count, pixels.
+TAP_TILE_PX = 128
 
 
 def linear_lut(gamma: float) -> np.ndarray:
@@ -103,70 +103,77 @@ def max_motion_px(motion_px: np.ndarray) -> float:
 
 
 def motion_blur_linear(linear: np.ndarray, motion_px: np.ndarray,
-                       border: int = cv2.BORDER_REPLICATE, band_rows: int | None = None,
+                       border: int = cv2.BORDER_REPLICATE, tile_px: int = TAP_TILE_PX,
                        interpolation: int = cv2.INTER_LINEAR) -> np.ndarray:
     """Average a linear-intensity image along each pixel's motion segment.
 
     The mean of ``L`` over the segment ``x + s * motion(x)``, s in [-1/2, 1/2], by the trapezoidal
-    rule on the taps ``s_k = k/(n-1) - 1/2``, k = 0..n-1, with bilinear samples and
-    ``n = tap_count(max |motion|)`` (the same taps for every pixel, so consecutive taps are under
-    half a pixel apart everywhere). OpenCV quantises sample positions to 1/32 px.
-
-    The output is built in bands of rows so that each band's sample map and sums stay in cache
-    (one ``cv2.remap`` per tap and band, reading the whole image); the bytes do not depend on the
-    band height.
+    rule on the taps ``s_k = k/(n-1) - 1/2``, k = 0..n-1, with bilinear samples. The image is cut
+    into ``tile_px`` x ``tile_px`` tiles on a fixed grid from the top-left corner, and each tile takes
+    its own ``n = tap_count(max |motion| in the tile)``, so consecutive taps are under half a pixel
+    apart everywhere while slow tiles do fewer look-ups (on the fixture scenes at 640 px, 128 px
+    tiles average 5.6 taps where the whole frame's fastest pixel needs 9). OpenCV quantises sample
+    positions to 1/32 px. Each tile's sample map and sums stay in cache (one ``cv2.remap`` per tap
+    and tile, reading the whole image).
 
     Args:
         linear: (H,W) or (H,W,C) float32 linear intensity (>= 0).
         motion_px: (H,W,2) float32 displacement (x = columns, y = rows) in pixels over the exposure,
             centred on the frame.
         border: OpenCV border mode for samples that fall outside the image.
-        band_rows: rows per band; None picks about 1 MiB of working set per OpenCV thread.
+        tile_px: side of the tiles that pick their own tap count (the result depends on it, by
+            the difference of two quadratures of the same integral).
         interpolation: ``cv2.INTER_LINEAR`` (bilinear, the default) or ``cv2.INTER_CUBIC``
             (about 3x slower; bilinear look-ups at fractional positions also low-pass the image,
-            which cubic does less: on the fixture scenes it matches a sub-frame reference
-            about 2.5 dB better).
+            which cubic does less).
 
     Returns:
         Same shape, float32. A copy of ``linear`` where no pixel moves.
     """
     _check_motion(linear.shape, motion_px)
+    expect(tile_px >= 1, f"tile_px = {tile_px!r}; expected a positive tile side")
     linear = np.ascontiguousarray(linear, dtype=np.float32)
     motion = np.ascontiguousarray(motion_px, dtype=np.float32)
     if not np.isfinite(motion).all():
         raise ValueError("motion_px holds non-finite values")
-    n = tap_count(max_motion_px(motion))
-    if n == 1:
-        return linear.copy()
     h, w = linear.shape[:2]
-    channels = 1 if linear.ndim == 2 else linear.shape[2]
-    if band_rows is None:
-        band_rows = max(8, cv2.getNumThreads() * _BAND_BYTES // (w * (16 + 12 * channels)))
+    magnitude = cv2.magnitude(np.ascontiguousarray(motion[..., 0]), np.ascontiguousarray(motion[..., 1]))
     grid = _pixel_grid(h, w)
-    inv = 1.0 / (n - 1)
     out = np.empty_like(linear)
-    for r0 in range(0, h, band_rows):
-        r1 = min(h, r0 + band_rows)
-        acc = out[r0:r1]
-        # The sample map walks from x - motion/2 to x + motion/2 in n - 1 equal steps, updated in
-        # place (float32 drift after 200 steps is ~1e-2 px, below OpenCV's 1/32 px positions).
-        step = motion[r0:r1] * np.float32(inv)
-        sample_map = cv2.scaleAdd(motion[r0:r1], -0.5, grid[r0:r1])
-        first = cv2.remap(linear, sample_map, None, interpolation, borderMode=border)
-        sample = np.empty_like(first)
-        for k in range(1, n):
-            cv2.add(sample_map, step, dst=sample_map)
-            dst = acc if k == 1 and n > 2 else sample
-            cv2.remap(linear, sample_map, None, interpolation, dst=dst, borderMode=border)
-            if 1 < k < n - 1:
-                cv2.add(acc, sample, dst=acc)
-        # Trapezoidal rule: interior taps weigh 1/(n-1), the two end taps half of that.
-        if n == 2:
-            cv2.addWeighted(first, 0.5, sample, 0.5, 0.0, dst=acc)
-        else:
-            cv2.add(first, sample, dst=sample)
-            cv2.addWeighted(acc, inv, sample, 0.5 * inv, 0.0, dst=acc)
+    for r0 in range(0, h, tile_px):
+        r1 = min(h, r0 + tile_px)
+        for c0 in range(0, w, tile_px):
+            c1 = min(w, c0 + tile_px)
+            n = tap_count(float(magnitude[r0:r1, c0:c1].max()))
+            out[r0:r1, c0:c1] = (linear[r0:r1, c0:c1] if n == 1 else
+                                 _tile_taps(linear, motion[r0:r1, c0:c1], grid[r0:r1, c0:c1], n, border,
+                                            interpolation))
     return out
+
+
+def _tile_taps(linear: np.ndarray, motion: np.ndarray, grid: np.ndarray, n: int, border: int,
+               interpolation: int) -> np.ndarray:
+    """The trapezoidal mean of ``n`` >= 2 taps for the pixels of one tile (its motion and pixel
+    coordinates), sampling the whole image."""
+    inv = 1.0 / (n - 1)
+    # The sample map walks from x - motion/2 to x + motion/2 in n - 1 equal steps, updated in
+    # place (float32 drift after 200 steps is ~1e-2 px, below OpenCV's 1/32 px positions).
+    step = motion * np.float32(inv)
+    sample_map = cv2.scaleAdd(motion, -0.5, grid)
+    first = cv2.remap(linear, sample_map, None, interpolation, borderMode=border)
+    acc = np.empty_like(first)
+    sample = np.empty_like(first)
+    for k in range(1, n):
+        cv2.add(sample_map, step, dst=sample_map)
+        dst = acc if k == 1 and n > 2 else sample
+        cv2.remap(linear, sample_map, None, interpolation, dst=dst, borderMode=border)
+        if 1 < k < n - 1:
+            cv2.add(acc, sample, dst=acc)
+    # Trapezoidal rule: interior taps weigh 1/(n-1), the two end taps half of that.
+    if n == 2:
+        return cv2.addWeighted(first, 0.5, sample, 0.5, 0.0)
+    cv2.add(first, sample, dst=sample)
+    return cv2.addWeighted(acc, inv, sample, 0.5 * inv, 0.0)
 
 
 def motion_blur(image_u8: np.ndarray, motion_px: np.ndarray, gamma: float = 2.2,

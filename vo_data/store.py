@@ -102,20 +102,6 @@ _FALLBACK_INT = (zc.ZstdCodec(level=3),)
 _FALLBACK_FLOAT = (_blosc("lz4", 5, "shuffle"),)
 
 
-def single_threaded_codecs() -> None:
-    """Let Blosc compress on the calling thread only (process-wide; idempotent).
-
-    The stages run in parallel over trajectories (one process each) and overlap compression with
-    compute in a writer thread; Blosc's own helper threads then only add synchronisation: on two
-    busy cores they doubled the CPU time of writing a 640 px flow chunk (9.0 -> 4.2 ms per frame
-    with one thread; all arrays of an upsampled frame 15.9 -> 9.2 ms). Output bytes do not depend
-    on Blosc's thread count.
-    """
-    import numcodecs.blosc
-
-    numcodecs.blosc.set_nthreads(1)
-
-
 def base_arrays(frames: int, height: int, width: int) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
     """The contract's base arrays of a trajectory with T = ``frames``: name -> (shape, dtype)."""
     t, h, w = int(frames), int(height), int(width)

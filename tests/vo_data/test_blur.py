@@ -55,15 +55,28 @@ def test_pixels_without_motion_keep_their_bytes():
 
 
 @pytest.mark.parametrize("d_px", [0.05, 0.3, 4.2])  # 0.05: two taps
-def test_rgb_blur_is_per_channel_and_independent_of_band_height(d_px):
+def test_rgb_blur_is_per_channel_and_tiles_agree_with_one_tap_count(d_px):
     rng = np.random.default_rng(4)
     linear = rng.random((37, 45, 3), dtype=np.float32)
     motion = (rng.standard_normal((37, 45, 2)) * d_px).astype(np.float32)
-    ref = motion_blur_linear(linear, motion, band_rows=37)
-    for band_rows in (1, 5, 16):
-        assert np.array_equal(motion_blur_linear(linear, motion, band_rows=band_rows), ref)
+    ref = motion_blur_linear(linear, motion, tile_px=10)
     for c in range(3):
-        assert np.array_equal(motion_blur_linear(np.ascontiguousarray(linear[..., c]), motion), ref[..., c])
+        assert np.array_equal(motion_blur_linear(np.ascontiguousarray(linear[..., c]), motion, tile_px=10),
+                              ref[..., c])
+    # One tile (every pixel at the count of the fastest one) and 10 px tiles (each its own count):
+    # two trapezoidal quadratures of the same integral, taps under half a pixel apart in both.
+    whole = motion_blur_linear(linear, motion, tile_px=64)
+    assert np.abs(whole - ref).max() < 0.04 and np.abs(whole - ref).mean() < 0.003
+
+
+def test_slow_tiles_take_fewer_taps_and_keep_their_pixels():
+    # Left tile still, right tile moving: the still tile is a copy (1 tap), however fast the other.
+    linear = np.random.default_rng(5).random((16, 32), dtype=np.float32)
+    motion = np.zeros((16, 32, 2), np.float32)
+    motion[:, 16:, 0] = 9.0
+    out = motion_blur_linear(linear, motion, tile_px=16)
+    assert np.array_equal(out[:, :16], linear[:, :16])
+    assert not np.allclose(out[:, 20:], linear[:, 20:])
 
 
 def test_tap_count_is_minimal_under_half_pixel_spacing():

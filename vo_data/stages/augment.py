@@ -45,9 +45,8 @@ from vo_data.config import check_choice, check_range, config_to_dict
 from vo_data.errors import UserError
 from vo_data.noise import frame_rng, gamma_noise
 from vo_data.regimes import Regime
-from vo_data.parallel import runs_serially
 from vo_data.stages.runner import (FAILED, SKIPPED, BlockWriter, Outcome, StageReport, complete_group,
-                                   resolve_url, run_stage)
+                                   resolve_url, run_stage, single_threaded_libraries)
 
 STAGE = "augment"
 DONE = "augmented"
@@ -134,7 +133,6 @@ class AugmentTask:
     store_url: str
     config: AugmentConfig
     force: bool = False
-    single_thread: bool = False  # one OpenCV thread (a dask worker; parallelism is over tasks)
 
 
 def augment_frames(rgb: np.ndarray, flows: np.ndarray, masks: np.ndarray, first_flow: int,
@@ -211,9 +209,11 @@ def augment_trajectory(task: AugmentTask, progress: Callable[[int], None] | None
     Returns a failed outcome (with the one-line message) for a UserError instead of raising, so
     the other trajectories of the run carry on.
     """
-    if task.single_thread:
-        cv2.setNumThreads(1)
-    store.single_threaded_codecs()
+    with single_threaded_libraries():
+        return _augment_trajectory(task, progress)
+
+
+def _augment_trajectory(task: AugmentTask, progress: Callable[[int], None] | None) -> Outcome:
     try:
         group = complete_group(task.store_url, task.key, "r+")
         t = int(group["rgb"].shape[0])
@@ -287,8 +287,7 @@ def augment(store_url: str | Path, config: AugmentConfig = AugmentConfig(), *, f
         if not keys:
             raise UserError(f"{store_url}: no complete trajectory; expected a store written by "
                             "`vo-data convert` or `vo-data upsample`")
-        serial = runs_serially(workers, scheduler, len(keys))
-        tasks = [AugmentTask(k, url, config, force, single_thread=not serial) for k in keys]
+        tasks = [AugmentTask(k, url, config, force) for k in keys]
         for task in tasks:  # a parameter clash anywhere is refused before anything is written
             _plan(root[task.key], task)
         totals = [int(root[k]["rgb"].shape[0]) for k in keys]

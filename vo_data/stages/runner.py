@@ -10,6 +10,7 @@ store's consolidated metadata; :meth:`StageReport.print_summary` is the CLI's cl
 
 from __future__ import annotations
 
+import contextlib
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
@@ -65,6 +66,30 @@ class StageReport:
             print(f"vo-data: error: {f.error}", file=sys.stderr)
         print(f"{where}: {self.count(self.done)} {self.done}{detail}, {self.count(SKIPPED)} already "
               f"complete, {self.count(FAILED)} failed")
+
+
+@contextlib.contextmanager
+def single_threaded_libraries():
+    """OpenCV's and Blosc's own thread pools off (one thread each) for the duration of a task.
+
+    The per-trajectory stages get their parallelism from processes (one per worker) and from their
+    own reader/writer threads; the libraries' pools on top only add synchronisation, which on two
+    busy cores cost more than it gained: a 640 px upsampled flow chunk took 9.0 ms CPU per frame to
+    write with Blosc's two threads and 4.2 ms with one, and `vo-data augment` ran at 70 ms CPU per
+    frame with OpenCV's pool, 46 ms without. The previous settings are restored afterwards (the
+    stages are also called in-process). Output bytes do not depend on either thread count.
+    """
+    import cv2
+    import numcodecs.blosc
+
+    cv_threads = cv2.getNumThreads()
+    blosc_threads = numcodecs.blosc.set_nthreads(1)
+    cv2.setNumThreads(1)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(cv_threads)
+        numcodecs.blosc.set_nthreads(blosc_threads)
 
 
 class BlockWriter:

@@ -30,9 +30,8 @@ from vo_data import __version__, store
 from vo_data.config import check_range, config_to_dict
 from vo_data.errors import UserError
 from vo_data.render import RenderConfig
-from vo_data.parallel import runs_serially
 from vo_data.stages.runner import (FAILED, SKIPPED, BlockWriter, Outcome, StageReport, complete_group,
-                                   finished_frames, resolve_url, run_stage)
+                                   finished_frames, resolve_url, run_stage, single_threaded_libraries)
 
 STAGE = "upsample"
 DONE = "upsampled"
@@ -71,7 +70,6 @@ class UpsampleTask:
     in_url: str
     out_url: str
     config: UpsampleConfig
-    single_thread: bool = False  # one OpenCV thread (a dask worker; parallelism is over tasks)
 
 
 class _ChunkReader:
@@ -133,11 +131,11 @@ def upsample_trajectory(task: UpsampleTask, progress: Callable[[int], None] | No
     Returns a failed outcome (with the one-line message) for a UserError instead of raising, so
     the other trajectories of the run carry on.
     """
-    if task.single_thread:
-        import cv2
+    with single_threaded_libraries():
+        return _upsample_trajectory(task, progress)
 
-        cv2.setNumThreads(1)
-    store.single_threaded_codecs()
+
+def _upsample_trajectory(task: UpsampleTask, progress: Callable[[int], None] | None) -> Outcome:
     try:
         src = complete_group(task.in_url, task.key, "r", what="source trajectory")
         where = f"{task.in_url}/{task.key}"
@@ -246,8 +244,7 @@ def upsample(in_url: str | Path, out_url: str | Path, config: UpsampleConfig = U
         for k in keys:  # a clash with what OUT holds is refused before anything is written
             finished_frames(out_root, k, STAGE, stage_config(config), f"{dst_url}/{k}", DONE,
                             "use a new OUT store")
-        serial = runs_serially(workers, scheduler, len(keys))
-        tasks = [UpsampleTask(k, src_url, dst_url, config, single_thread=not serial) for k in keys]
+        tasks = [UpsampleTask(k, src_url, dst_url, config) for k in keys]
         totals = []
         for k in keys:
             g = src_root[k]
