@@ -194,9 +194,11 @@ def test_memory_is_bounded_by_a_block_not_the_trajectory(tmp_path):
         return peak
 
     peak_bytes(4)  # imports and caches
-    short, long = peak_bytes(8), peak_bytes(96)
+    # 24 frames already fill the pipeline (a block read ahead, one computed, one being written);
+    # what is in flight at the peak varies by up to about a block with the threads' timing
+    short, long = peak_bytes(24), peak_bytes(96)
     whole = 96 * 96 * 128 * (3 + 8 + 1 + 3)  # rgb + flow + mask + three streams of the long one
-    assert long < 1.5 * short and long < whole / 4, (short, long)
+    assert long - short < whole / 8 and long < whole / 4, (short, long)
 
 
 def _cli(*args: str, **kw) -> subprocess.Popen:

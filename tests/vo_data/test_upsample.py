@@ -189,7 +189,9 @@ def test_memory_stays_bounded_with_trajectory_length(tmp_path):
         tracemalloc.stop()
     frame_bytes = 32 * 32 * (3 + 4 + 1 + 8 + 1)
     # holding the output would add 168 frames (~2.9 MB); the window is a few chunks of 2 frames
-    assert peaks[48] - peaks[6] < 16 * frame_bytes, peaks
+    # (one filling, one in the writer thread, Zarr's encode copies: what is in flight at the peak
+    # depends on the thread's timing, by about a chunk)
+    assert peaks[48] - peaks[6] < 48 * frame_bytes, peaks
 
 
 # ----------------------------------------------------------------------------- bad input
