@@ -120,21 +120,27 @@ def whole_stage(args) -> None:
         print(f"== whole stage: `vo-data augment STORE --regime all --exposure-ms {args.exposure_ms:g}`, "
               f"fresh process, fixture stores of {short} and {long} frames (10 Hz) at {args.stage_size} px, "
               f"best of {args.stage_repeat}, {st.load()} on {st.cpu_count()} cores")
-        runs = {n: st.run_cli(["augment", str(folder / f"work{n}.zarr"), "--regime", "all",
-                               "--exposure-ms", f"{args.exposure_ms:g}"],
-                              [(str(folder / f"work{n}.zarr"), stores[n])], args.stage_repeat)
-                for n in (short, long)}
-        p = st.per_item(runs[short], runs[long], long - short)
+        def per_frame(checkout: Path | None) -> st.PerItem:
+            runs = {n: st.run_cli(["augment", str(folder / f"work{n}.zarr"), "--regime", "all",
+                                   "--exposure-ms", f"{args.exposure_ms:g}"],
+                                  [(str(folder / f"work{n}.zarr"), stores[n])], args.stage_repeat, checkout)
+                    for n in (short, long)}
+            return st.per_item(runs[short], runs[long], long - short)
+
+        results = [("this checkout", per_frame(None))]
+        if args.baseline:
+            results.append((f"baseline {args.baseline}", per_frame(args.baseline)))
         cv2.setNumThreads(1)
         f_wall, f_cpu, taps = stage_floor(stores[long], range(short, long), args.exposure_ms / 1e3, args.repeats)
         n = long - short
         f_wall, f_cpu = f_wall / n, f_cpu / n
         print(f"floor per source frame ({taps / n:.1f} taps x 1-channel float32 cv2.remap + standard normals, "
               f"one thread, frames {short}..{long - 1}): wall {f_wall:.2f} ms, thread CPU {f_cpu:.2f} ms")
-        print(f"augment, all three streams: {p.wall_ms:6.1f} ms wall = {p.wall_ms / f_wall:4.2f}x floor "
-              f"(goal <= 3x), {p.cpu_ms:6.1f} ms CPU = {p.cpu_ms / f_cpu:4.2f}x | per source frame "
-              f"(runs {p.short.wall_s:.2f} / {p.long.wall_s:.2f} s wall, {p.short.cpu_s:.2f} / "
-              f"{p.long.cpu_s:.2f} s CPU)")
+        for label, p in results:
+            print(f"{label}: augment, all three streams: {p.wall_ms:6.1f} ms wall = {p.wall_ms / f_wall:4.2f}x "
+                  f"floor (goal <= 3x), {p.cpu_ms:6.1f} ms CPU = {p.cpu_ms / f_cpu:4.2f}x | per source frame "
+                  f"(runs {p.short.wall_s:.2f} / {p.long.wall_s:.2f} s wall, {p.short.cpu_s:.2f} / "
+                  f"{p.long.cpu_s:.2f} s CPU)")
         if args.scaling:
             src = st.fixture_store(folder, args.scaling_frames, args.stage_size, trajectories=2)
             work = str(folder / "work_scaling.zarr")
@@ -162,6 +168,8 @@ def main() -> None:
     ap.add_argument("--scaling", action="store_true", help="also time 2 trajectories with 1 and 2 workers")
     ap.add_argument("--scaling-frames", type=int, default=10, help="frames per scaling trajectory")
     ap.add_argument("--no-kernels", action="store_true", help="whole stage only")
+    ap.add_argument("--baseline", type=Path, default=None,
+                    help="another checkout whose whole stage is timed in the same run, for comparison")
     ap.add_argument("--data", type=Path, default=None,
                     help="folder for the generated stores (kept and reused; default: a temporary one)")
     args = ap.parse_args()

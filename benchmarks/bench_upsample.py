@@ -168,8 +168,9 @@ def measure_memory(frames: list[int], size: int) -> list[dict]:
 
 
 def time_stage(folder: Path, size: int, frames: tuple[int, int], rates: list[float],
-               repeat: int) -> dict[float, st.PerItem]:
-    """Per output frame of `vo-data upsample` at each rate: (long - short) / extra output frames."""
+               repeat: int, checkout: Path | None = None) -> dict[float, st.PerItem]:
+    """Per output frame of `vo-data upsample` at each rate: (long - short) / extra output frames
+    (of the ``vo_data`` in ``checkout`` when given)."""
     from vo_data.render import output_timeline
 
     stores = {n: st.fixture_store(folder, n, size) for n in frames}
@@ -177,7 +178,7 @@ def time_stage(folder: Path, size: int, frames: tuple[int, int], rates: list[flo
     for rate in rates:
         counts = {n: len(output_timeline(np.arange(n) / 10.0, rate)[0]) for n in frames}
         runs = {n: st.run_cli(["upsample", stores[n], str(folder / f"out{n}.zarr"), "--rate-hz", f"{rate:g}"],
-                              [(str(folder / f"out{n}.zarr"), None)], repeat) for n in frames}
+                              [(str(folder / f"out{n}.zarr"), None)], repeat, checkout) for n in frames}
         res[rate] = st.per_item(runs[frames[0]], runs[frames[1]], counts[frames[1]] - counts[frames[0]])
     return res
 
@@ -204,6 +205,8 @@ def main() -> None:
     ap.add_argument("--scaling", action="store_true", help="also time 2 trajectories with 1 and 2 workers")
     ap.add_argument("--scaling-frames", type=int, default=10, help="source frames per scaling trajectory")
     ap.add_argument("--no-memory", action="store_true", help="skip the peak-memory runs")
+    ap.add_argument("--baseline", type=Path, default=None,
+                    help="another checkout whose whole stage is timed in the same run, for comparison")
     ap.add_argument("--data", type=Path, default=None,
                     help="folder for the generated stores (kept and reused; default: a temporary one)")
     ap.add_argument("--child", nargs=2, metavar=("SRC", "OUT"), help=argparse.SUPPRESS)
@@ -245,11 +248,15 @@ def main() -> None:
               f"{st.load()} on {st.cpu_count()} cores")
         print(f"floor per output frame (2 RGB + 1 float32 cv2.remap, one thread): wall {floor_wall:.2f} ms, "
               f"thread CPU {floor_cpu:.2f} ms")
-        for rate, p in time_stage(folder, args.size, (short, long), args.rates, args.stage_repeat).items():
-            print(f"{rate:4g} Hz: {p.wall_ms:6.1f} ms wall = {p.wall_ms / floor_wall:4.2f}x floor (goal <= 5x), "
-                  f"{p.cpu_ms:6.1f} ms CPU = {p.cpu_ms / floor_cpu:4.2f}x | per output frame over "
-                  f"{p.extra} extra frames (runs {p.short.wall_s:.2f} / {p.long.wall_s:.2f} s wall, "
-                  f"{p.short.cpu_s:.2f} / {p.long.cpu_s:.2f} s CPU)")
+        for label, checkout in [("this checkout", None)] + ([(f"baseline {args.baseline}", args.baseline)]
+                                                              if args.baseline else []):
+            print(f"-- {label}")
+            for rate, p in time_stage(folder, args.size, (short, long), args.rates, args.stage_repeat,
+                                      checkout).items():
+                print(f"{rate:4g} Hz: {p.wall_ms:6.1f} ms wall = {p.wall_ms / floor_wall:4.2f}x floor (goal <= 5x), "
+                      f"{p.cpu_ms:6.1f} ms CPU = {p.cpu_ms / floor_cpu:4.2f}x | per output frame over "
+                      f"{p.extra} extra frames (runs {p.short.wall_s:.2f} / {p.long.wall_s:.2f} s wall, "
+                      f"{p.short.cpu_s:.2f} / {p.long.cpu_s:.2f} s CPU), {st.load()}")
         if args.scaling:
             one, two = time_scaling(folder, args.size, args.scaling_frames, args.stage_repeat)
             print(f"2 trajectories x {args.scaling_frames} frames to 40 Hz: 1 worker {one.wall_s:.2f} s, "

@@ -43,12 +43,18 @@ class Run:
     cpu_s: float
 
 
-def run_cli(args: list[str], fresh: list[tuple[str, str | None]], repeat: int) -> Run:
+def run_cli(args: list[str], fresh: list[tuple[str, str | None]], repeat: int,
+            checkout: Path | None = None) -> Run:
     """Best of ``repeat`` runs of ``vo-data ARGS`` in a fresh process.
 
     ``fresh``: (path, template) pairs prepared before every run: the path is removed and, when a
     template is given, copied from it (a stage must not find its output already complete).
+    ``checkout``: run the ``vo_data`` of another checkout of the project (a baseline, same
+    environment), instead of this one.
     """
+    env = None
+    if checkout is not None:
+        env = {**os.environ, "PYTHONPATH": str(Path(checkout).resolve())}
     walls, cpus = [], []
     for _ in range(repeat):
         for path, template in fresh:
@@ -57,7 +63,8 @@ def run_cli(args: list[str], fresh: list[tuple[str, str | None]], repeat: int) -
                 shutil.copytree(template, path)
         t0 = time.perf_counter()
         proc = subprocess.Popen([sys.executable, "-m", "vo_data.cli", *args], stdout=subprocess.DEVNULL,
-                                stderr=subprocess.PIPE, text=True)
+                                stderr=subprocess.PIPE, text=True, env=env,
+                                cwd=None if checkout is None else str(checkout))
         _, status, usage = os.wait4(proc.pid, 0)
         walls.append(time.perf_counter() - t0)
         cpus.append(usage.ru_utime + usage.ru_stime)
