@@ -361,6 +361,44 @@ def evaluate_vio(
 
 
 @app.command()
+def headroom(
+    data: list[str] = typer.Option(..., "--data", help="Store(s) with the split (repeat for 10/20/40 Hz stores)."),
+    out: str = typer.Option("results/headroom", "--out", help="Output directory (headroom.md/csv/json, "
+                            "grid.csv, table.md, plots/, jobs/)."),
+    split: str = typer.Option("test", "--split", help="Split to score: test or train."),
+    rates: list[float] = typer.Option([20.0], "--rates", help="Frame rates (Hz); each needs trajectories "
+                                      "of that rate in --data."),
+    s: list[float] = typer.Option([1.0, 3.0], "--s", help="Constraint multipliers (scored from one play)."),
+    grid: str = typer.Option("", "--grid", help="Static settings: FAST:PATCH:RANSAC comma lists (their "
+                             "product, e.g. 10,20,40:11,15:1.0,2.0) or a YAML file; default: 6 FAST x "
+                             "5 patch x 4 RANSAC values on the paper's action grid."),
+    reference: list[str] = typer.Option(["openvins"], "--reference", help="Static presets scored for scale, "
+                                        "outside the grid (openvins, euroc, FAST,PATCH,RANSAC, ...)."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Seed of the regime schedule (same for every setting)."),
+    config: str = typer.Option(None, "--config", help="Training YAML for the splits and env settings."),
+    section: str = typer.Option("train", "--section", help="Section of --config."),
+    workers: int = typer.Option(2, "--workers", min=1, help="Processes running (setting, rate) jobs."),
+    no_plots: bool = typer.Option(False, "--no-plots", help="Skip the figures."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Could adaptation pay? Score a grid of static settings; report the best static setting, the
+    regime, trajectory x regime and per-frame oracles and their headroom (reward, %, Table IV columns).
+
+    Repeated values: `--rates 10 20 --s 1 3`. A rerun reuses every finished (setting, rate) job.
+    """
+    from vo_rl.evaluation.headroom import HeadroomConfig
+    from vo_rl.evaluation.headroom import headroom as run
+
+    cfg = HeadroomConfig(data=tuple(data), out=out, split=split, rates_hz=tuple(rates), s=tuple(s),
+                         grid=grid, references=tuple(reference or ()), seed=seed, config=config or "",
+                         section=section, workers=workers, plots=not no_plots)
+    res = run(cfg, progress=not quiet)
+    print(res.paths["headroom.md"].read_text().split("\n## ")[0].rstrip())
+    print(f"{out}: headroom.md, headroom.csv, grid.csv, table.md, headroom.json, plots/ "
+          f"({res.jobs_run} jobs run, {res.jobs_reused} reused)")
+
+
+@app.command()
 def export(
     run_dir: str = typer.Argument(..., help="Run directory written by `vo-rl train`."),
     format: str = typer.Option("onnx", "--format", help="onnx (onnxruntime) or torchscript (torch.jit.load)."),
@@ -381,7 +419,8 @@ def export(
 
 
 #: Options of a command that take several values after one flag (`--rates 10 20 40`).
-MULTI_VALUE_OPTIONS = {"evaluate": ("--rates", "--s", "--bold-among")}
+MULTI_VALUE_OPTIONS = {"evaluate": ("--rates", "--s", "--bold-among"),
+                       "headroom": ("--rates", "--s", "--reference")}
 
 
 def expand_multi_value(argv: list[str]) -> list[str]:
