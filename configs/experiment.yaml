@@ -1,0 +1,101 @@
+# `make experiment` (pipelines/experiment.py): the paper's protocol on hard synthetic scenes at a
+# size a 2-core machine runs. Sections:
+#   train, s1, s3       vo-rl train / pso / evaluate / headroom settings (s1 and s3 are merged over
+#                       train, they set the constraint multiplier of the PPO runs)
+#   tiny, tiny_s1, ...  the same at a smoke-test size (`python pipelines/experiment.py --tiny`)
+#   pretrain            vo-rl pretrain-encoder
+#   pipeline            the pipeline's own constants (scenes, rates, seeds, budgets, outputs)
+#   pipeline_tiny       overrides of `pipeline` for --tiny
+#   paper               documentation only: the full-scale settings and their projected cost
+# Only what differs from vo_rl.rl.train.TrainConfig's defaults (the paper's) is written here.
+
+train:
+  total_steps: 196608          # 6 x 32768: six PPO updates of n_envs x n_steps transitions
+  n_envs: 2                    # one env per core
+  checkpoint_every: 32768
+  keep_checkpoints: 2
+  splits:
+    train: ["HardTrain*"]      # one sequence per training environment, at 10, 20 and 40 Hz
+    test: ["HardTest*"]        # unseen environments
+  env:
+    reward: {s: 1.0}
+  ppo:
+    n_steps: 1024              # rollout per env: 2 x 1024 = 2048 transitions per update
+    batch_size: 256
+    n_epochs: 5
+    lr_start: 3.0e-4
+    lr_end: 3.0e-5
+
+s1:
+  env: {reward: {s: 1.0}}
+s3:
+  env: {reward: {s: 3.0}}
+
+# Smoke-test size: a few PPO updates, seconds each.
+tiny: &tiny
+  total_steps: 128
+  n_envs: 1
+  vec_env: dummy
+  checkpoint_every: 64
+  ppo: {n_steps: 64, batch_size: 32, n_epochs: 1}
+tiny_s1:
+  <<: *tiny
+  env: {reward: {s: 1.0}}
+tiny_s3:
+  <<: *tiny
+  env: {reward: {s: 3.0}}
+
+pretrain:
+  steps: 4000
+  batch_size: 32
+  buffer_size: 512             # replay memory ~ 2 x buffer_size x H x W bytes (0.4 GB at 640 px)
+  learning_starts: 128
+
+pipeline:
+  difficulty: hard             # vo-data synth --difficulty (Data_hard trajectories)
+  size: 640                    # px, the paper's TartanAirV2 resolution (runtime budget binds only there)
+  frames: 60                   # per trajectory at 10 Hz (6 s; 120 at 20 Hz, 240 at 40 Hz)
+  train_envs: 6                # HardTrain00..05, one trajectory each
+  test_envs: 2                 # HardTest00..01 (seed + 1000: scenes no training env shares)
+  seed: 0
+  rates_hz: [10, 20, 40]
+  s: [1, 3]
+  sections: {1: s1, 3: s3}     # config section of the PPO runs at each s
+  rl_seeds: [0, 1, 2]
+  pretrain_steps: 4000
+  pso: {budget: 120, particles: 12}
+  headroom_grid: ""            # "" = vo-rl headroom's default 120-point grid
+  headroom_rates_hz: [20]      # the goal is stated at 20 Hz
+  workers: 2
+  data_dir: data/experiment
+  runs_dir: runs/experiment
+  results_dir: results/experiment
+
+pipeline_tiny:
+  difficulty: hard
+  size: 64
+  frames: 8
+  train_envs: 1
+  test_envs: 1
+  rates_hz: [10, 20]
+  sections: {1: tiny_s1, 3: tiny_s3}
+  rl_seeds: [0]
+  pretrain_steps: 40
+  pso: {budget: 4, particles: 2}
+  headroom_grid: "20,60:7,15:1.0"
+  headroom_rates_hz: [20]
+  data_dir: data/experiment_tiny
+  runs_dir: runs/experiment_tiny
+  results_dir: results/experiment_tiny
+
+# Documentation only (nothing reads it): the paper's full-scale protocol and what it would cost
+# here, projected from the per-step costs measured at the experiment size (docs/experiment.md).
+paper:
+  data: "TartanAirV2 Data_hard, 640 x 640 px; 68000 training frames (one sequence per training
+    environment); 10, 20, 40 Hz; regime streams nominal / blur / blur_noise"
+  pretrain: {steps: 20000, batch_size: 64, buffer_size: 2048}
+  train: {total_steps: 50000000, n_envs: 256, n_steps: 128, batch_size: 2048, seeds: 3, s: [1, 3]}
+  pso: {budget: 120, particles: 12, split: train}
+  projected_cost: "6 PPO runs x 5e7 transitions; at the measured cost of one 640 px transition on
+    one core (see docs/experiment.md) this is CPU-years on this machine: the paper's 256 parallel
+    environments need a many-core host"
