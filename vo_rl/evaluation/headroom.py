@@ -58,6 +58,7 @@ import io
 import itertools
 import json
 import math
+import os
 import time
 from concurrent.futures import as_completed
 from contextlib import nullcontext
@@ -72,6 +73,7 @@ from vo_data import store as vstore
 from vo_data.config import check_range, config_to_dict, read_yaml_mapping
 from vo_data.errors import UserError
 from vo_data.pool import process_pool
+from vo_data.regimes import Regime
 from vo_data.progress import progress_bar
 from vo_rl.baselines.presets import static_params
 from vo_rl.evaluation import table as T
@@ -181,13 +183,8 @@ def _checked(spec: str, make: Callable[[], list[FrontendParams]]) -> list[Fronte
 
 
 def point_label(p: FrontendParams) -> str:
-    """``f20_p15_r2.008`` (file names, CSV)."""
-    return f"f{p.fast_threshold}_p{p.patch_size}_r{p.ransac_px:.4g}"
-
-
-def point_text(p: FrontendParams) -> str:
-    """``FAST 20, patch 15, RANSAC 2.008`` (reports)."""
-    return f"FAST {p.fast_threshold}, patch {p.patch_size}, RANSAC {p.ransac_px:.3g}"
+    """``f20_p15_r2.0`` (job file names): the exact values, so distinct points never share a file."""
+    return f"f{p.fast_threshold}_p{p.patch_size}_r{p.ransac_px!r}"
 
 
 # --------------------------------------------------------------------------------------------
@@ -369,6 +366,12 @@ def rescore(cols: dict[str, np.ndarray], s: float, reward_cfg: RewardConfig,
     return reward, over
 
 
+def regime_order(regime: np.ndarray) -> list[str]:
+    """The regimes present, in :class:`vo_data.regimes.Regime` order (nominal, blur, blur_noise)."""
+    present = set(regime.tolist())
+    return [r.value for r in Regime if r.value in present] + sorted(present - {r.value for r in Regime})
+
+
 def _argmax(v: np.ndarray) -> int:
     """First index of the maximum (grid order breaks ties)."""
     return int(np.argmax(v))
@@ -520,6 +523,7 @@ def headroom(cfg: HeadroomConfig, *, progress: bool = True) -> HeadroomResult:
                                         if frames and np.sum(frames) else None),
                       "updates_per_grid_point": {str(r): sum(x.n_frames for x in rr)
                                                  for r, rr in by_rate.items()},
+                      "load_1min": os.getloadavg()[0],
                       "note": "wall time of each job's play (frontend + reward + reads) as measured "
                               "when it ran, in its worker; reused jobs keep their first measurement"}
     paths = _write(out, cfg, report, blocks, points)
@@ -547,7 +551,7 @@ def _block_report(block: Block, cols: Sequence[dict], rcols: Sequence[dict], poi
     top, spread = top_spread(mean)
     best = int(block.choice["static"][0])
     base = float(mean[best])
-    regimes = list(dict.fromkeys(block.regime.tolist()))
+    regimes = regime_order(block.regime)
     levels: dict[str, Any] = {}
     for lv in LEVELS:
         ch = block.choice[lv]
@@ -763,7 +767,8 @@ def _cost_line(report: dict[str, Any]) -> str:
     return (f"{c['grid_points']} grid points x {len(report['trajectories'])} rate(s): {c['jobs']} jobs "
             f"({c['jobs_run']} run now). Measured per job (one grid point, one rate, the whole split): "
             f"{_f(c['job_wall_s_mean'], '{:.1f}')} s mean, {_f(ms, '{:.2f}')} ms per frontend update; "
-            f"updates per grid point: {c['updates_per_grid_point']}.")
+            f"updates per grid point: {c['updates_per_grid_point']}; load average (1 min) at the end: "
+            f"{c['load_1min']:.1f}.")
 
 
 def _write(out: Path, cfg: HeadroomConfig, report: dict[str, Any], blocks: Sequence[tuple],
@@ -820,25 +825,38 @@ def heat_grid(values: np.ndarray, points: Sequence[FrontendParams]) -> tuple[np.
     return img, fast, patch, best.ransac_px
 
 
+#: Reward range the heat maps' colours span below each panel's best (collapsed settings far below
+#: would otherwise flatten the region that matters).
+HEAT_RANGE = 0.1
+
+
 def plot_heatmaps(block: Block, points: Sequence[FrontendParams], path: Path, title: str) -> Path:
-    """Mean reward over FAST x patch at the best RANSAC, one panel per regime and one pooled."""
+    """Mean reward over FAST x patch at the best RANSAC, one panel per regime and one pooled,
+    each cell's value written in it, the best cell outlined in red."""
     plt = _pyplot()
-    regimes = list(dict.fromkeys(block.regime.tolist()))
+    regimes = regime_order(block.regime)
     panels = [("all frames", np.ones(block.regime.size, bool))] + [(r, block.regime == r) for r in regimes]
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.8), squeeze=False)
     for ax, (name, m) in zip(axes[0], panels):
         vals = block.reward[:, m].mean(axis=1)
         img, fast, patch, rho = heat_grid(vals, points)
-        im = ax.imshow(img, origin="lower", aspect="auto", cmap="viridis")
+        top = float(np.nanmax(img))
+        im = ax.imshow(img, origin="lower", aspect="auto", cmap="viridis",
+                       vmin=max(float(np.nanmin(img)), top - HEAT_RANGE), vmax=top)
         ax.set_xticks(range(len(patch)), [str(p) for p in patch])
         ax.set_yticks(range(len(fast)), [str(f) for f in fast])
+        for (i, j), v in np.ndenumerate(img):
+            if np.isfinite(v):
+                ax.text(j, i, f"{v:.3f}", ha="center", va="center", fontsize=6,
+                        color="black" if v > top - HEAT_RANGE / 2 else "white")
         i, j = np.unravel_index(np.nanargmax(img), img.shape)
-        ax.plot(j, i, marker="*", color="red", ms=12)
+        ax.add_patch(plt.Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, ec="red", lw=2))
         ax.set_xlabel("KLT patch [px]")
         ax.set_ylabel("FAST threshold")
-        ax.set_title(f"{name} (n = {int(m.sum())})\nRANSAC {rho:.3g} px, best {np.nanmax(img):.4f}", fontsize=9)
-        fig.colorbar(im, ax=ax, shrink=0.85, label="mean reward")
-    fig.suptitle(f"Reward over the grid: {title}", fontsize=10)
+        ax.set_title(f"{name} (n = {int(m.sum())})\nRANSAC {rho:.3g} px, best {top:.4f}", fontsize=9)
+        fig.colorbar(im, ax=ax, shrink=0.85, extend="min", label="mean reward")
+    fig.suptitle(f"Mean reward over the grid: {title} (colours clipped {HEAT_RANGE:g} below each "
+                 "panel's best)", fontsize=10)
     fig.tight_layout()
     return _save(fig, path)
 
@@ -846,7 +864,7 @@ def plot_heatmaps(block: Block, points: Sequence[FrontendParams], path: Path, ti
 def plot_optima(block: Block, points: Sequence[FrontendParams], path: Path, title: str) -> Path:
     """Mean reward per regime of each level, the regime's best setting written above its bar."""
     plt = _pyplot()
-    regimes = list(dict.fromkeys(block.regime.tolist()))
+    regimes = regime_order(block.regime)
     groups = ["all"] + regimes
     fig, ax = plt.subplots(figsize=(2.2 + 2.0 * len(groups), 4.2))
     width = 0.8 / len(LEVELS)

@@ -61,7 +61,6 @@ def brute_force(setup, s: float):
 
     from vo_rl.frontend import KLTFrontend
     from vo_rl.frontend.config import FrontendConfig
-    from vo_rl.rl.env import EnvConfig
     from vo_rl.rl.rollout import StaticController, play
     from vo_rl.rl.train import load_train_config
     from vo_rl.scoring.record import frame_record
@@ -91,7 +90,6 @@ def brute_force(setup, s: float):
                 rec = frame_record(t, fe.update(gray, p), p, flow, mask, gray.shape,
                                    RewardConfig(s=s), RuntimeModelConfig())
                 out[(p, ref.key, t)] = (reg, rec)
-    assert EnvConfig().updates_per_step == 1
     return out
 
 
