@@ -20,9 +20,9 @@ model's ``runtime_model_ms``, ...) and :func:`rescore` adds ``r_comp`` and ``ove
 every requested s with :func:`vo_rl.scoring.reward.budget_terms`, the function the records are
 made with (the test compares it with a play at that s). Jobs are written to
 ``jobs/<point>__<rate>hz.npz`` with a sidecar ``.json`` holding the job's key
-(:func:`vo_rl.evaluation.evaluate.job_key`: the parameters, the env settings with s fixed, the
-seed, the trajectories and the :func:`~vo_rl.streams.splits.data_fingerprint` of the streams and
-flow read); a rerun with the same inputs does no frontend work, a rebuilt store is replayed.
+(:func:`make_job`: the parameters, the env settings with s fixed, the seed, the trajectories
+and the :func:`~vo_rl.streams.splits.data_fingerprint` of the streams and flow read, computed once
+per rate); a rerun with the same inputs does no frontend work, a rebuilt store is replayed.
 
 What is reported per (rate, s) block, on the frames of the split at that rate, with R[g, t] the
 reward of grid point g at frame t:
@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
 import io
 import itertools
 import json
@@ -73,17 +74,18 @@ from vo_data import store as vstore
 from vo_data.config import check_range, config_to_dict, read_yaml_mapping
 from vo_data.errors import UserError
 from vo_data.pool import process_pool
-from vo_data.regimes import Regime
 from vo_data.progress import progress_bar
+from vo_data.regimes import Regime
+from vo_rl import __version__
 from vo_rl.baselines.presets import static_params
 from vo_rl.evaluation import table as T
-from vo_rl.evaluation.evaluate import MethodSpec, job_key, refs_by_rate
+from vo_rl.evaluation.evaluate import refs_by_rate
 from vo_rl.frontend.config import FrontendParams
 from vo_rl.rl.rollout import StaticController, play
 from vo_rl.rl.train import TrainConfig, load_train_config
 from vo_rl.scoring import params as grid
 from vo_rl.scoring.reward import RewardConfig, budget_terms
-from vo_rl.streams.splits import resolve_split
+from vo_rl.streams.splits import data_fingerprint, resolve_split
 
 #: Default coarse grid (6 x 5 x 4 = 120 points), every value on the paper's action grid
 #: (:mod:`vo_rl.scoring.params`): FAST thresholds log-spaced around OpenVINS's 20, patch sizes
@@ -105,6 +107,8 @@ COMPARED = ("runtime_ms_mean", "runtime_ms_median", "epe_px_mean", "epe_px_media
             "over_budget_frames", "reward_mean")
 #: s at which jobs play (s enters only the compute term, added back by :func:`rescore`).
 PLAY_S = 1.0
+#: Spreads below this are ties (equal rewards up to rounding): no headroom / spread ratio.
+SPREAD_TOL = 1e-9
 
 
 # --------------------------------------------------------------------------------------------
@@ -262,13 +266,27 @@ def _play_env(env_cfg: Any) -> Any:
     return dataclasses.replace(env_cfg, reward=dataclasses.replace(env_cfg.reward, s=PLAY_S))
 
 
+def data_key(refs: Sequence[Any], env_cfg: Any) -> str:
+    """:func:`vo_rl.streams.splits.data_fingerprint` of what a job reads: the regime streams and
+    the flow of ``refs`` (computed once per rate; every job of that rate reads the same arrays)."""
+    arrays = [r.array_path for r in env_cfg.loader.schedule.regimes] + ["flow_px", "flow_mask"]
+    return data_fingerprint(refs, arrays)
+
+
 def make_job(params: FrontendParams, name: str, kind: str, rate_hz: float, refs: Sequence[Any],
-             env_cfg: Any, seed: int, out: Path) -> Job:
+             env_cfg: Any, seed: int, out: Path, data: str | None = None) -> Job:
+    """The job of one setting at one rate; ``data``: :func:`data_key` of ``refs`` (computed if None).
+
+    Its key is a SHA-256 over the parameters, the rate, the trajectories, the env settings with
+    s fixed to :data:`PLAY_S`, the seed, the package version and ``data``, so a rebuilt store, another
+    schedule or another frontend setting replays it, and a reference equal to a grid point
+    shares that point's job.
+    """
     env = _play_env(env_cfg)
-    # The key depends on the parameters only, so a reference equal to a grid point shares its job.
-    label = point_label(params)
-    spec = MethodSpec(name=label, run=label, kind="static", source=f"headroom:{label}", params=params)
-    key = job_key(spec, PLAY_S, rate_hz, refs, env, seed)
+    payload = {"params": dataclasses.asdict(params), "rate_hz": float(rate_hz),
+               "refs": [dataclasses.asdict(r) for r in refs], "env": config_to_dict(env), "seed": int(seed),
+               "version": __version__, "data": data if data is not None else data_key(refs, env_cfg)}
+    key = hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()
     path = out / "jobs" / f"{point_label(params)}__{_fmt_num(rate_hz)}hz.npz"
     return Job(params=params, name=name, kind=kind, rate_hz=float(rate_hz), refs=tuple(refs),
                env_cfg=env, seed=seed, path=str(path), key=key)
@@ -485,9 +503,10 @@ def headroom(cfg: HeadroomConfig, *, progress: bool = True) -> HeadroomResult:
     grid_jobs: dict[float, list[Job]] = {}
     ref_jobs: dict[float, list[Job]] = {}
     for rate, rrefs in by_rate.items():
-        grid_jobs[rate] = [make_job(p, point_label(p), "grid", rate, rrefs, env_cfg, cfg.seed, out)
+        data = data_key(rrefs, env_cfg)
+        grid_jobs[rate] = [make_job(p, point_label(p), "grid", rate, rrefs, env_cfg, cfg.seed, out, data)
                            for p in points]
-        ref_jobs[rate] = [make_job(p, name, "reference", rate, rrefs, env_cfg, cfg.seed, out)
+        ref_jobs[rate] = [make_job(p, name, "reference", rate, rrefs, env_cfg, cfg.seed, out, data)
                           for name, p in refs_params]
     every = [j for r in by_rate for j in grid_jobs[r] + ref_jobs[r]]
     unique = list({j.path: j for j in every}.values())   # a reference equal to a grid point runs once
@@ -567,7 +586,7 @@ def _block_report(block: Block, cols: Sequence[dict], rcols: Sequence[dict], poi
                 per_regime[reg]["params"] = dataclasses.asdict(points[int(ch[m][0])])
         v = float(r.mean())
         entry = {"reward_mean": v, "headroom": v - base, "headroom_pct": _pct(v - base, base),
-                 "headroom_over_spread": ((v - base) / spread) if spread > 0 else None,
+                 "headroom_over_spread": ((v - base) / spread) if spread > SPREAD_TOL else None,
                  "per_regime": per_regime,
                  "table": _stats(level_records(cols, block, ch))}
         if lv == "static":
@@ -857,8 +876,7 @@ def plot_heatmaps(block: Block, points: Sequence[FrontendParams], path: Path, ti
         fig.colorbar(im, ax=ax, shrink=0.85, extend="min", label="mean reward")
     fig.suptitle(f"Mean reward over the grid: {title} (colours clipped {HEAT_RANGE:g} below each "
                  "panel's best)", fontsize=10)
-    fig.tight_layout()
-    return _save(fig, path)
+    return _save(fig, path)   # bbox_inches="tight" lays it out
 
 
 def plot_optima(block: Block, points: Sequence[FrontendParams], path: Path, title: str) -> Path:
