@@ -95,6 +95,9 @@ def test_steps_read_what_earlier_steps_write():
             assert argv[argv.index("--encoder") + 1] in written
         if cmd == "pso":
             written.add(argv[argv.index("--out") + 1])
+        if cmd == "headroom":
+            refs = [argv[i + 1] for i, a in enumerate(argv) if a == "--reference"]
+            assert all(x in written for x in refs if x.endswith(".yaml"))
         if cmd == "evaluate":
             pols = [argv[i + 1].split("=", 1)[-1] for i, a in enumerate(argv) if a == "--policy"]
             assert all(x in written for x in pols if not x.startswith("static:"))

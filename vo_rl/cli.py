@@ -372,8 +372,11 @@ def headroom(
     grid: str = typer.Option("", "--grid", help="Static settings: FAST:PATCH:RANSAC comma lists (their "
                              "product, e.g. 10,20,40:11,15:1.0,2.0) or a YAML file; default: 6 FAST x "
                              "5 patch x 4 RANSAC values on the paper's action grid."),
-    reference: list[str] = typer.Option(["openvins"], "--reference", help="Static presets scored for scale, "
-                                        "outside the grid (openvins, euroc, FAST,PATCH,RANSAC, ...)."),
+    reference: list[str] = typer.Option(["openvins"], "--reference", help="Settings scored for scale, outside "
+                                        "the grid: static presets (openvins, euroc, FAST,PATCH,RANSAC) or "
+                                        "`vo-rl pso` result YAMLs."),
+    pooled: bool = typer.Option(False, "--pooled", help="One block over all --rates together in split order "
+                                "(PSO's play when the rates cover the split) instead of one per rate."),
     seed: int = typer.Option(0, "--seed", min=0, help="Seed of the regime schedule (same for every setting)."),
     config: str = typer.Option(None, "--config", help="Training YAML for the splits and env settings."),
     section: str = typer.Option("train", "--section", help="Section of --config."),
@@ -391,7 +394,7 @@ def headroom(
 
     cfg = HeadroomConfig(data=tuple(data), out=out, split=split, rates_hz=tuple(rates), s=tuple(s),
                          grid=grid, references=tuple(reference or ()), seed=seed, config=config or "",
-                         section=section, workers=workers, plots=not no_plots)
+                         section=section, workers=workers, plots=not no_plots, pooled=pooled)
     res = run(cfg, progress=not quiet)
     print(res.paths["headroom.md"].read_text().split("\n## ")[0].rstrip())
     print(f"{out}: headroom.md, headroom.csv, grid.csv, table.md, headroom.json, plots/ "

@@ -41,8 +41,12 @@ reward of grid point g at frame t:
   and per regime, and the same comparison on the paper's Table IV columns
   (:func:`vo_rl.scoring.summary.summarize` over the frames each level chose, through
   :mod:`vo_rl.evaluation.table`);
-* **references** (``--reference``, default OpenVINS defaults): static presets scored on the same
-  frames, outside the grid (they choose no oracle), for scale.
+* **references** (``--reference``, default OpenVINS defaults): static presets or ``vo-rl pso``
+  results scored on the same frames, outside the grid (they choose no oracle), for scale.
+
+``--pooled`` makes one block of every requested rate together (the trajectories in split order,
+``rate_hz`` 0): with the rates covering the split and PSO's seed this is PSO's objective exactly, so
+a PSO result as a reference is held against the grid's best static setting on its own frames.
 
 Outputs in ``--out``: ``headroom.md`` (the report), ``headroom.csv`` (one row per block, level and
 regime), ``grid.csv`` (mean reward of every grid point per block and regime), ``table.csv`` /
@@ -78,6 +82,7 @@ from vo_data.progress import progress_bar
 from vo_data.regimes import Regime
 from vo_rl import __version__
 from vo_rl.baselines.presets import static_params
+from vo_rl.baselines.pso import load_pso_result
 from vo_rl.evaluation import table as T
 from vo_rl.evaluation.evaluate import refs_by_rate
 from vo_rl.frontend.config import FrontendParams
@@ -105,6 +110,8 @@ LEVEL_NAMES = {"static": "best static", "regime_oracle": "regime oracle",
 #: Table IV columns compared between levels (change in % against the best static).
 COMPARED = ("runtime_ms_mean", "runtime_ms_median", "epe_px_mean", "epe_px_median", "n_fts_lt20",
             "over_budget_frames", "reward_mean")
+#: The rate key of a pooled block (``--pooled``: every requested rate played together).
+POOLED = 0.0
 #: s at which jobs play (s enters only the compute term, added back by :func:`rescore`).
 PLAY_S = 1.0
 #: Spreads below this are ties (equal rewards up to rounding): no headroom / spread ratio.
@@ -211,6 +218,8 @@ class HeadroomConfig:
         config, section: train.yaml for the splits and env settings (default: built-in defaults).
         workers: processes running (grid point, rate) jobs.
         plots: write the figures.
+        pooled: one block over the trajectories of every requested rate together, in split order
+            (``vo-rl pso``'s play when the rates cover the split: the same frames and schedule).
     """
 
     data: tuple[str, ...]
@@ -225,6 +234,7 @@ class HeadroomConfig:
     section: str = "train"
     workers: int = 2
     plots: bool = True
+    pooled: bool = False
 
     def __post_init__(self) -> None:
         if not self.data:
@@ -287,7 +297,8 @@ def make_job(params: FrontendParams, name: str, kind: str, rate_hz: float, refs:
                "refs": [dataclasses.asdict(r) for r in refs], "env": config_to_dict(env), "seed": int(seed),
                "version": __version__, "data": data if data is not None else data_key(refs, env_cfg)}
     key = hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()
-    path = out / "jobs" / f"{point_label(params)}__{_fmt_num(rate_hz)}hz.npz"
+    rate = "pooled-" + "-".join(sorted({_fmt_num(r.rate_hz) for r in refs})) if rate_hz == POOLED else _fmt_num(rate_hz)
+    path = out / "jobs" / f"{point_label(params)}__{rate}hz.npz"
     return Job(params=params, name=name, kind=kind, rate_hz=float(rate_hz), refs=tuple(refs),
                env_cfg=env, seed=seed, path=str(path), key=key)
 
@@ -490,7 +501,7 @@ def headroom(cfg: HeadroomConfig, *, progress: bool = True) -> HeadroomResult:
     """Score the grid on the split at every rate and s; write the report into ``cfg.out``."""
     atomic.check_output(cfg.out, "dir", "--out")
     points = parse_grid(cfg.grid)
-    refs_params = [(name, static_params(name)) for name in cfg.references]
+    refs_params = [reference_params(spec) for spec in cfg.references]
     splits, env_cfg, settings_from = load_settings(cfg)
     if env_cfg.updates_per_step != 1:
         raise UserError(f"{settings_from}: env.updates_per_step = {env_cfg.updates_per_step}; "
@@ -498,6 +509,9 @@ def headroom(cfg: HeadroomConfig, *, progress: bool = True) -> HeadroomResult:
     stores = vstore.canonical_urls(cfg.data)
     refs = resolve_split(stores, splits, cfg.split, env_cfg.loader.schedule.regimes)
     by_rate = refs_by_rate(refs, cfg.rates_hz, cfg.data, cfg.split)
+    if cfg.pooled:   # one block, the trajectories of every requested rate in split order
+        chosen = {r.name for rr in by_rate.values() for r in rr}
+        by_rate = {POOLED: [r for r in refs if r.name in chosen]}
     out = Path(cfg.out)
     (out / "jobs").mkdir(parents=True, exist_ok=True)
     grid_jobs: dict[float, list[Job]] = {}
@@ -547,6 +561,22 @@ def headroom(cfg: HeadroomConfig, *, progress: bool = True) -> HeadroomResult:
                               "when it ran, in its worker; reused jobs keep their first measurement"}
     paths = _write(out, cfg, report, blocks, points)
     return HeadroomResult(report=report, paths=paths, jobs_run=len(todo), jobs_reused=len(unique) - len(todo))
+
+
+def reference_params(spec: str) -> tuple[str, FrontendParams]:
+    """(name, parameters) of a ``--reference``: a ``vo-rl pso`` result YAML (name: its file stem) or
+    a static preset spec (:func:`vo_rl.baselines.presets.static_params`)."""
+    if spec.endswith((".yaml", ".yml")) and Path(spec).is_file():
+        data = read_yaml_mapping(spec)
+        if "budget" in data and "s" in data:
+            res = load_pso_result(spec)
+            return f"{Path(spec).stem} (PSO, s = {float(res['s']):g})", res["frontend_params"]
+    return spec, static_params(spec)
+
+
+def rate_text(rate_hz: float) -> str:
+    """``20 Hz``, or ``all rates`` for a pooled block."""
+    return "all rates" if rate_hz == POOLED else f"{rate_hz:g} Hz"
 
 
 def _check_aligned(cols: Sequence[dict[str, np.ndarray]], jobs: Sequence[Job]) -> None:
@@ -730,7 +760,7 @@ def markdown_text(report: dict[str, Any], cost_line: str) -> str:
     for b in report["blocks"]:
         lv = b["levels"]
         lines.append(
-            f"| {b['s']:g} | {b['rate_hz']:g} Hz | {b['n_frames']} | {_p(b['best_static'])} | "
+            f"| {b['s']:g} | {rate_text(b['rate_hz'])} | {b['n_frames']} | {_p(b['best_static'])} | "
             f"{lv['static']['reward_mean']:.4f} | {b['spread_top3']:.4f} | {lv['regime_oracle']['reward_mean']:.4f} | "
             f"{_signed(lv['regime_oracle']['headroom'])} | {_signed(lv['regime_oracle']['headroom_pct'], '{:+.2f}')} | "
             f"{_f(lv['regime_oracle']['headroom_over_spread'], '{:.1f}')} | "
@@ -740,7 +770,7 @@ def markdown_text(report: dict[str, Any], cost_line: str) -> str:
     lines.append("")
     for b in report["blocks"]:
         lv = b["levels"]
-        lines += [f"## s = {b['s']:g}, {b['rate_hz']:g} Hz ({b['n_frames']} frames)", ""]
+        lines += [f"## s = {b['s']:g}, {rate_text(b['rate_hz'])} ({b['n_frames']} frames)", ""]
         lines.append("Three best static settings: " + "; ".join(
             f"{_p(t['params'])} ({t['reward_mean']:.4f})" for t in b["top3"]) + ".")
         lines += ["", "| Regime | Frames | Best static | Best setting in this regime | Its reward | "
@@ -802,8 +832,8 @@ def _write(out: Path, cfg: HeadroomConfig, report: dict[str, Any], blocks: Seque
     paths["table.csv"], paths["table.md"] = out / "table.csv", out / "table.md"
     if cfg.plots:
         for block, _, _ in blocks:
-            tag = f"s{_fmt_num(block.s)}_{_fmt_num(block.rate_hz)}hz"
-            title = f"s = {block.s:g}, {block.rate_hz:g} Hz, {cfg.split} split"
+            tag = f"s{_fmt_num(block.s)}_" + ("pooled" if block.rate_hz == POOLED else f"{_fmt_num(block.rate_hz)}hz")
+            title = f"s = {block.s:g}, {rate_text(block.rate_hz)}, {cfg.split} split"
             paths[f"plots/heatmap_{tag}.png"] = plot_heatmaps(block, points, out / "plots" / f"heatmap_{tag}.png", title)
             paths[f"plots/optima_{tag}.png"] = plot_optima(block, points, out / "plots" / f"optima_{tag}.png", title)
     atomic.write_text(out / "grid.csv", grid_csv_text(report))

@@ -303,3 +303,23 @@ def test_cli_runs_and_prints_the_summary(setup, tmp_path, monkeypatch, capsys):
     rows = list(csv.DictReader((tmp_path / "cli" / "headroom.csv").open()))
     assert {r["s"] for r in rows} == {"1", "3"}
     assert not math.isnan(float(rows[0]["reward_mean"]))
+
+
+def test_pooled_block_scores_a_pso_result_as_pso_did(setup, tmp_path):
+    """--pooled over every rate of the split is PSO's play: a PSO result as a reference gets
+    exactly the mean reward PSO's own objective recorded for it."""
+    from vo_rl.baselines.pso import PSOConfig, optimise_static
+    from vo_rl.evaluation.headroom import headroom
+
+    s20 = make_fixture_store(setup["root"] / "s20", trajectories=1, frames=FRAMES, size=SIZE, rate_hz=20.0)
+    stores = (setup["store"], s20)
+    pso = tmp_path / "pso.yaml"
+    res = optimise_static(list(stores), setup["config"], "train", "test", 3.0,
+                          PSOConfig(budget=2, particles=2, seed=SEED, workers=1), pso, progress=False)
+    out = headroom(_cfg(setup, tmp_path / "pooled", data=stores, rates_hz=(10.0, 20.0), s=(3.0,), pooled=True,
+                        grid="10:7:0.5", references=(str(pso),)), progress=False)
+    (b,) = out.report["blocks"]
+    assert b["rate_hz"] == 0.0 and b["n_frames"] == 3 * FRAMES
+    (ref,) = b["references"].values()
+    assert ref["reward_mean"] == pytest.approx(res["reward"], abs=1e-12)
+    assert "all rates" in (tmp_path / "pooled" / "headroom.md").read_text()
