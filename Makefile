@@ -25,10 +25,11 @@ TRAIN_OUT ?= runs/train
 ENCODER ?=
 TRAIN_ARGS ?=
 
-.PHONY: venv demo test test-fast upsample augment train bench clean-demo help
+.PHONY: venv demo experiment test test-fast upsample augment train bench clean-demo help
 
 help:
 	@echo "make demo      run the whole pipeline on generated fixture scenes"
+	@echo "make experiment [EXPERIMENT_ARGS='--tiny']  the paper's protocol on hard scenes (docs/experiment.md)"
 	@echo "make test      run the test suite (slow tests included)"
 	@echo "make upsample RATE=40 [IN=...] [OUT=...]"
 	@echo "make augment REGIME=blur [STORE=...]"
@@ -53,6 +54,11 @@ test-fast: $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/python pipelines/demo.py
+
+# `make experiment`: settings in configs/experiment.yaml; EXPERIMENT_ARGS='--tiny' for a smoke run.
+EXPERIMENT_ARGS ?=
+experiment: $(STAMP)
+	$(BIN)/python pipelines/experiment.py $(EXPERIMENT_ARGS)
 
 upsample: $(STAMP)
 	$(BIN)/vo-data upsample $(IN) $(OUT) --rate-hz $(RATE)

@@ -31,7 +31,7 @@ s1:
 s3:
   env: {reward: {s: 3.0}}
 
-# Smoke-test size: a few PPO updates, seconds each.
+# Smoke-test size: a few PPO updates, seconds each (the whole --tiny pipeline: 456 s at load 17).
 tiny: &tiny
   total_steps: 128
   n_envs: 1
@@ -89,13 +89,14 @@ pipeline_tiny:
   results_dir: results/experiment_tiny
 
 # Documentation only (nothing reads it): the paper's full-scale protocol and what it would cost
-# here, projected from the per-step costs measured at the experiment size (docs/experiment.md).
+# here, projected from measured per-update costs (docs/experiment.md).
 paper:
   data: "TartanAirV2 Data_hard, 640 x 640 px; 68000 training frames (one sequence per training
     environment); 10, 20, 40 Hz; regime streams nominal / blur / blur_noise"
   pretrain: {steps: 20000, batch_size: 64, buffer_size: 2048}
   train: {total_steps: 50000000, n_envs: 256, n_steps: 128, batch_size: 2048, seeds: 3, s: [1, 3]}
   pso: {budget: 120, particles: 12, split: train}
-  projected_cost: "6 PPO runs x 5e7 transitions; at the measured cost of one 640 px transition on
-    one core (see docs/experiment.md) this is CPU-years on this machine: the paper's 256 parallel
-    environments need a many-core host"
+  projected_cost: "6 PPO runs x 5e7 transitions = 3e8 transitions; at about 31 ms per 640 px
+    transition per core (measured for one play, docs/experiment.md) that is about 54 days on 2
+    cores: the paper's 256 parallel environments need a many-core host. The pipeline: size above
+    projects to about 10 h on 2 idle cores (PPO 5 h, PSO up to 2.6 h, headroom 1.4 h)"
