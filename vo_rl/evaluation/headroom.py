@@ -73,7 +73,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from vo_data import atomic
+from vo_data import atomic, lock
 from vo_data import store as vstore
 from vo_data.config import check_range, config_to_dict, read_yaml_mapping
 from vo_data.errors import UserError
@@ -498,8 +498,14 @@ def load_settings(cfg: HeadroomConfig) -> tuple[Any, Any, str]:
 
 
 def headroom(cfg: HeadroomConfig, *, progress: bool = True) -> HeadroomResult:
-    """Score the grid on the split at every rate and s; write the report into ``cfg.out``."""
-    atomic.check_output(cfg.out, "dir", "--out")
+    """Score the grid on the split at every rate and s; write the report into ``cfg.out`` (held by
+    one writer at a time: a second headroom into the same folder is refused, naming the holder)."""
+    lock.check_output_dir(cfg.out, "results directory (--out)", create=False)
+    with lock.writer_lock(cfg.out, "results directory"):
+        return _headroom(cfg, progress=progress)
+
+
+def _headroom(cfg: HeadroomConfig, *, progress: bool) -> HeadroomResult:
     points = parse_grid(cfg.grid)
     refs_params = [reference_params(spec) for spec in cfg.references]
     splits, env_cfg, settings_from = load_settings(cfg)

@@ -323,3 +323,24 @@ def test_pooled_block_scores_a_pso_result_as_pso_did(setup, tmp_path):
     (ref,) = b["references"].values()
     assert ref["reward_mean"] == pytest.approx(res["reward"], abs=1e-12)
     assert "all rates" in (tmp_path / "pooled" / "headroom.md").read_text()
+
+
+def test_a_second_writer_of_the_output_folder_is_refused(setup, tmp_path):
+    import subprocess
+
+    from vo_data.lock import LockedError
+    from vo_rl.evaluation.headroom import headroom
+
+    out = tmp_path / "held"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import time\nfrom vo_data.lock import writer_lock\n"
+         f"with writer_lock({str(out)!r}):\n    print('held', flush=True)\n    time.sleep(300)\n"],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(LockedError, match=rf"pid {holder.pid}"):
+            headroom(_cfg(setup, out, grid="20:15:2.0", references=()), progress=False)
+        assert sorted(p.name for p in out.iterdir()) == [".vo-adapt.lock"]  # nothing written
+    finally:
+        holder.kill()
+        holder.wait()
