@@ -374,7 +374,7 @@ def headroom(
                              "5 patch x 4 RANSAC values on the paper's action grid."),
     reference: list[str] = typer.Option(["openvins"], "--reference", help="Settings scored for scale, outside "
                                         "the grid: static presets (openvins, euroc, FAST,PATCH,RANSAC) or "
-                                        "`vo-rl pso` result YAMLs."),
+                                        "`vo-rl pso` result YAMLs; `none` for none."),
     pooled: bool = typer.Option(False, "--pooled", help="One block over all --rates together in split order "
                                 "(PSO's play when the rates cover the split) instead of one per rate."),
     seed: int = typer.Option(0, "--seed", min=0, help="Seed of the regime schedule (same for every setting)."),
@@ -392,9 +392,10 @@ def headroom(
     from vo_rl.evaluation.headroom import HeadroomConfig
     from vo_rl.evaluation.headroom import headroom as run
 
+    refs = tuple(r for r in reference or () if r != "none")
     cfg = HeadroomConfig(data=tuple(data), out=out, split=split, rates_hz=tuple(rates), s=tuple(s),
-                         grid=grid, references=tuple(reference or ()), seed=seed, config=config or "",
-                         section=section, workers=workers, plots=not no_plots, pooled=pooled)
+                         grid=grid, references=refs, seed=seed, config=config or "", section=section,
+                         workers=workers, plots=not no_plots, pooled=pooled)
     res = run(cfg, progress=not quiet)
     print(res.paths["headroom.md"].read_text().split("\n## ")[0].rstrip())
     print(f"{out}: headroom.md, headroom.csv, grid.csv, table.md, headroom.json, plots/ "
