@@ -183,9 +183,9 @@ def augment(
                                 "are computed in linear intensity)."),
     seed: int = typer.Option(0, "--seed", help="Noise seed; a frame's noise depends only on (seed, "
                              "trajectory, frame index)."),
-    interpolation: str = typer.Option("linear", "--interpolation", help="How the blur's taps sample "
-                                      "the frame: linear (bilinear), or cubic (sharper, about 2x the "
-                                      "blur's time; docs/augment.md)."),
+    interpolation: str = typer.Option(None, "--interpolation", help="How the blur's taps sample "
+                                      "the frame: cubic [default] or linear (bilinear: about half the "
+                                      "blur's time, 3-5 dB less accurate at 12.5 ms; docs/augment.md)."),
     force: bool = typer.Option(False, "--force", help="Rebuild streams already complete with other "
                                "parameters (default: refuse)."),
     workers: int = typer.Option(1, "--workers", help="Local dask worker processes "
@@ -201,7 +201,8 @@ def augment(
     from vo_data.stages.augment import AugmentConfig, augment as run_augment, parse_regimes
 
     cfg = AugmentConfig(regimes=parse_regimes(regime), exposure_ms=exposure_ms,
-                        noise_sigma=noise_sigma, gamma=gamma, seed=seed, interpolation=interpolation)
+                        noise_sigma=noise_sigma, gamma=gamma, seed=seed,
+                        **({} if interpolation is None else {"interpolation": interpolation}))
     report = run_augment(store, cfg, force=force, workers=workers, scheduler=scheduler)
     report.print_summary(store)
     if report.failures:

@@ -81,11 +81,12 @@ class AugmentConfig:
         noise_sigma: std of the additive noise on linear intensity in [0, 1] (>= 0).
         gamma: encoding gamma of the 8-bit images (> 0), for blur and noise.
         seed: noise seed (>= 0); a frame's noise depends on (seed, trajectory key, frame index).
-        interpolation: how the blur's taps sample the frame: ``linear`` (bilinear, default) or
-            ``cubic`` (about 2x the stage's blur time). Bilinear look-ups at fractional positions
+        interpolation: how the blur's taps sample the frame: ``cubic`` (default) or ``linear``
+            (bilinear, about half the stage's blur time). Bilinear look-ups at fractional positions
             also low-pass the image: against a sub-frame rendered reference (640 px fixture)
             bilinear taps score 41.6-42.4 dB at a 50 ms exposure (cubic 42.5-43.6) and 42.3-43.2 dB
-            at 12.5 ms (cubic 45.9-47.4) (docs/augment.md).
+            at 12.5 ms (cubic 45.9-47.4), about level with no blur at all, so cubic stays the
+            default: accuracy first (docs/augment.md).
     """
 
     regimes: tuple[Regime, ...] = tuple(Regime)
@@ -93,7 +94,7 @@ class AugmentConfig:
     noise_sigma: float = 0.0125
     gamma: float = 2.2
     seed: int = 0
-    interpolation: str = "linear"
+    interpolation: str = "cubic"
 
     def __post_init__(self) -> None:
         if not self.regimes:
