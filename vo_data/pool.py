@@ -16,6 +16,7 @@ Every worker of :func:`process_pool` therefore watches its parent two ways:
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import multiprocessing as mp
 import os
@@ -23,8 +24,10 @@ import signal
 import sys
 import threading
 import time
-from concurrent.futures import ProcessPoolExecutor
-from typing import Any, Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from typing import Any, Callable, Sequence
+
+from vo_data.progress import progress_bar
 
 _PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
@@ -64,3 +67,28 @@ def process_pool(max_workers: int, initializer: Callable[..., Any] | None = None
     return ProcessPoolExecutor(max_workers=max_workers, mp_context=mp.get_context("spawn"),
                                initializer=_worker_init,
                                initargs=(os.getpid(), float(poll_s), initializer, tuple(initargs)))
+
+
+def run_jobs(fn: Callable[..., Any], jobs: Sequence[Any], weight: Callable[[Any], int], *, workers: int,
+             label: str, unit: str = "updates", progress: bool = True) -> None:
+    """Run ``fn(job, advance)`` for every job under one progress bar, here or in a :func:`process_pool`.
+
+    With ``workers <= 1`` (or one job) the jobs run in this process and ``advance(n)`` moves the
+    bar as they go; otherwise they run as ``fn(job)`` in a pool of ``min(workers, len(jobs))``
+    processes and the bar moves by ``weight(job)`` as each ends. The first job error is raised.
+    """
+    if not jobs:
+        return
+    bar_ctx = progress_bar(label, unit=unit) if progress else contextlib.nullcontext(None)
+    with bar_ctx as bar:
+        task = bar.add_task(label, total=sum(weight(j) for j in jobs)) if bar else None
+        if workers <= 1 or len(jobs) == 1:
+            for j in jobs:
+                fn(j, (lambda n: bar.advance(task, n)) if bar else None)
+            return
+        with process_pool(min(workers, len(jobs))) as pool:
+            futs = {pool.submit(fn, j): j for j in jobs}
+            for f in as_completed(futs):
+                f.result()
+                if bar:
+                    bar.advance(task, weight(futs[f]))

@@ -37,7 +37,6 @@ import hashlib
 import json
 import math
 import re
-from concurrent.futures import as_completed
 from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,8 +48,7 @@ from vo_data import atomic, lock
 from vo_data import store as vstore
 from vo_data.config import check_range, config_to_dict, load_config, read_yaml_mapping
 from vo_data.errors import UserError
-from vo_data.pool import process_pool
-from vo_data.progress import progress_bar
+from vo_data.pool import run_jobs
 from vo_rl import __version__
 from vo_rl.baselines.presets import static_params
 from vo_rl.baselines.pso import load_pso_result
@@ -424,26 +422,8 @@ def _evaluate(cfg: EvalConfig, *, progress: bool, warn: Callable[[str], None]) -
 
 
 def _run_jobs(jobs: Sequence[Job], workers: int, progress: bool) -> None:
-    total = sum(sum(r.n_frames for r in j.refs) for j in jobs)
-    if not jobs:
-        return
-
-    bar_ctx = nullcontext(None)
-    if progress:
-        bar_ctx = progress_bar(f"evaluate {len(jobs)} runs", unit="updates")
-    with bar_ctx as bar:
-        task = bar.add_task(f"evaluate {len(jobs)} runs", total=total) if bar else None
-        if workers <= 1 or len(jobs) == 1:
-            for j in jobs:
-                run_job(j, (lambda n: bar.advance(task, n)) if bar else None)
-            return
-
-        with process_pool(min(workers, len(jobs))) as pool:
-            futs = {pool.submit(run_job, j): j for j in jobs}
-            for f in as_completed(futs):
-                f.result()
-                if bar:
-                    bar.advance(task, sum(r.n_frames for r in futs[f].refs))
+    run_jobs(run_job, jobs, lambda j: sum(r.n_frames for r in j.refs), workers=workers,
+             label=f"evaluate {len(jobs)} runs", progress=progress)
 
 
 def _plots(out: Path, cfg: EvalConfig, rows: Sequence[Any], records_of: dict) -> dict[str, Path]:

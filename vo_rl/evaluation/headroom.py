@@ -65,20 +65,16 @@ import json
 import math
 import os
 import time
-from concurrent.futures import as_completed
-from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from vo_data import atomic, lock
+from vo_data import atomic, lock, pool
 from vo_data import store as vstore
 from vo_data.config import check_range, config_to_dict, read_yaml_mapping
 from vo_data.errors import UserError
-from vo_data.pool import process_pool
-from vo_data.progress import progress_bar
 from vo_data.regimes import Regime
 from vo_rl import __version__
 from vo_rl.baselines.presets import static_params
@@ -356,22 +352,8 @@ def load_job(job: Job) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
 
 def run_jobs(jobs: Sequence[Job], workers: int, progress: bool) -> None:
     """Run ``jobs`` (in a pool whose workers die with this process when ``workers > 1``)."""
-    if not jobs:
-        return
-    total = sum(sum(r.n_frames for r in j.refs) for j in jobs)
-    bar_ctx = progress_bar(f"headroom {len(jobs)} settings", unit="updates") if progress else nullcontext(None)
-    with bar_ctx as bar:
-        task = bar.add_task(f"headroom {len(jobs)} settings", total=total) if bar else None
-        if workers <= 1 or len(jobs) == 1:
-            for j in jobs:
-                run_job(j, (lambda n: bar.advance(task, n)) if bar else None)
-            return
-        with process_pool(min(workers, len(jobs))) as pool:
-            futs = {pool.submit(run_job, j): j for j in jobs}
-            for f in as_completed(futs):
-                f.result()
-                if bar:
-                    bar.advance(task, sum(r.n_frames for r in futs[f].refs))
+    pool.run_jobs(run_job, jobs, lambda j: sum(r.n_frames for r in j.refs), workers=workers,
+                  label=f"headroom {len(jobs)} settings", progress=progress)
 
 
 # --------------------------------------------------------------------------------------------
