@@ -205,13 +205,7 @@ class KLTFrontend:
     def update(self, gray_u8: np.ndarray, params: FrontendParams) -> UpdateResult:
         """Process one (H, W) uint8 grey frame with the given parameters."""
         t_start = time.perf_counter()
-        if not isinstance(params, FrontendParams):
-            raise TypeError(f"params must be FrontendParams, got {type(params).__name__}")
-        gray = np.asarray(gray_u8)
-        if gray.ndim != 2 or gray.dtype != np.uint8:
-            raise ValueError(f"frame must be (H, W) uint8, got {gray.shape} {gray.dtype}")
-        if self._shape is not None and gray.shape != self._shape:
-            raise ValueError(f"frame size changed from {self._shape} to {gray.shape}; call reset()")
+        gray = self._checked(gray_u8, params)
         cfg = self.config
         times = dict.fromkeys(SECTIONS, 0.0)
         self._frame += 1
@@ -256,28 +250,8 @@ class KLTFrontend:
                                      np.full(n_detected, self._frame - 1, np.int64)])
             n_features = int(p0.shape[0])
 
-            t = time.perf_counter()
-            win = params.patch_size
-            klt_levels = self._levels.get(win)
-            if klt_levels is None:
-                klt_levels = min(levels_for_window(w, h, win, cfg.pyr_levels), pyr.n_levels - 1)
-                self._levels[win] = klt_levels
-            p1, status, iters = track_klt(self._prev_pyr, pyr, p0, None, win, klt_levels,
-                                          cfg.klt_max_iter, cfg.klt_eps, cfg.klt_min_eig)
-            n_klt = int(iters.sum(dtype=np.int64))
-            times["klt"] = time.perf_counter() - t
-
-            t = time.perf_counter()
-            inlier = np.ones(n_features, bool)
-            if n_features >= cfg.ransac_min_points:
-                n0, n1 = self._normalise(p0), self._normalise(p1)
-                thr = params.ransac_px / max(self._fx, self._fy)
-                res = ransac_fundamental(n0, n1, thr, cfg.ransac_confidence,
-                                         cfg.ransac_max_iter, cfg.ransac_seed)
-                inlier = res.inliers
-                n_ransac = res.n_iter
-                N_ransac = n_features
-            times["ransac"] = time.perf_counter() - t
+            p1, status, n_klt, klt_levels = self._klt(pyr, p0, params.patch_size, w, h, times)
+            inlier, n_ransac, N_ransac = self._ransac(p0, p1, params.ransac_px, times)
 
             alive, lost_klt, lost_ransac, lost_border = _survivors(p1, status, inlier, w, h)
             rejected = p1[status & ~inlier].astype(np.float32)
@@ -296,6 +270,47 @@ class KLTFrontend:
             n_lost_klt=lost_klt, n_lost_ransac=lost_ransac, n_lost_border=lost_border,
             klt_levels=klt_levels, detected_on_current=on_current, timings_s=times,
             params=params, frame_index=self._frame, rejected_pts=rejected)
+
+    def _checked(self, gray_u8: np.ndarray, params: FrontendParams) -> np.ndarray:
+        """The frame as a (H, W) uint8 array of this frontend's size; TypeError/ValueError otherwise."""
+        if not isinstance(params, FrontendParams):
+            raise TypeError(f"params must be FrontendParams, got {type(params).__name__}")
+        gray = np.asarray(gray_u8)
+        if gray.ndim != 2 or gray.dtype != np.uint8:
+            raise ValueError(f"frame must be (H, W) uint8, got {gray.shape} {gray.dtype}")
+        if self._shape is not None and gray.shape != self._shape:
+            raise ValueError(f"frame size changed from {self._shape} to {gray.shape}; call reset()")
+        return gray
+
+    def _klt(self, pyr, p0: np.ndarray, win: int, w: int, h: int,
+             times: dict[str, float]) -> tuple[np.ndarray, np.ndarray, int, int]:
+        """KLT of ``p0`` from the previous pyramid into ``pyr``: (p1, status, iterations, levels)."""
+        cfg = self.config
+        t = time.perf_counter()
+        klt_levels = self._levels.get(win)
+        if klt_levels is None:
+            klt_levels = min(levels_for_window(w, h, win, cfg.pyr_levels), pyr.n_levels - 1)
+            self._levels[win] = klt_levels
+        p1, status, iters = track_klt(self._prev_pyr, pyr, p0, None, win, klt_levels,
+                                      cfg.klt_max_iter, cfg.klt_eps, cfg.klt_min_eig)
+        times["klt"] = time.perf_counter() - t
+        return p1, status, int(iters.sum(dtype=np.int64)), klt_levels
+
+    def _ransac(self, p0: np.ndarray, p1: np.ndarray, ransac_px: float,
+                times: dict[str, float]) -> tuple[np.ndarray, int, int]:
+        """RANSAC on the normalised correspondences: (inlier mask, iterations, points), or all
+        inliers and no iterations below ``ransac_min_points``."""
+        cfg = self.config
+        t = time.perf_counter()
+        n = int(p0.shape[0])
+        inlier, n_iter, n_points = np.ones(n, bool), 0, 0
+        if n >= cfg.ransac_min_points:
+            res = ransac_fundamental(self._normalise(p0), self._normalise(p1),
+                                     ransac_px / max(self._fx, self._fy), cfg.ransac_confidence,
+                                     cfg.ransac_max_iter, cfg.ransac_seed)
+            inlier, n_iter, n_points = res.inliers, res.n_iter, n
+        times["ransac"] = time.perf_counter() - t
+        return inlier, n_iter, n_points
 
     def _normalise(self, pts: np.ndarray) -> np.ndarray:
         """(N, 2) px -> normalised (undistorted, when the camera is) image coordinates, float32
