@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -152,26 +153,11 @@ def preview(url: str, key: str | None, out: str | Path, frames: str | None = Non
     """
     from matplotlib import colormaps
     from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.cm import ScalarMappable
     from matplotlib.colors import Normalize
     from matplotlib.figure import Figure
-    from matplotlib.patches import Patch
 
-    root = store.open_store(url)
-    if key is None:
-        keys = store.list_trajectories(root)
-        if not keys:
-            raise UserError(f"{url}: no complete trajectory; expected a store written by `vo-data convert`")
-        key = keys[0]
-    group = store.trajectory_group(root, key)
+    group, key, out = _checked_inputs(url, key, out, panel_px)
     where = f"{url}/{key}"
-    if not store.is_complete(group):
-        raise UserError(f"{where}: trajectory is incomplete; expected a complete one (rerun the stage that writes it)")
-    out = Path(out)
-    if out.suffix.lower() != ".png":
-        raise UserError(f"{out}: expected a .png path for the contact sheet")
-    if panel_px < 32:
-        raise UserError(f"--panel-px {panel_px}: expected at least 32")
 
     t = int(group["stamp_s"].shape[0])
     rows = parse_frames(frames, t, where)
@@ -226,34 +212,73 @@ def preview(url: str, key: str | None, out: str | Path, frames: str | None = Non
             sheet.boxes[(r, sheet.columns[c])] = (x0, y0, x0 + pw, y0 + ph)
             v = data.get((r, a))
             if v is None:
-                ax.set_facecolor("#eeeeee")
-                ax.set_axis_on()
-                ax.set_xticks([])
-                ax.set_yticks([])
-                ax.text(0.5, 0.5, "no flow\n(last frame)", ha="center", va="center", fontsize=8,
-                        transform=ax.transAxes)
+                _no_flow_panel(ax)
                 continue
-            if a == "depth_m":
-                img = (depth_cmap(depth_norm(v))[..., :3] * 255).astype(np.uint8)
-            elif a == "flow_px":
-                img = flow_to_rgb(v, flow_max)
-            elif a == "flow_mask":
-                img = mask_to_rgb(v)
-            elif a == "valid":
-                base = data.get((r, "rgb"))
-                gray = (base.mean(axis=-1) if base is not None else np.full(v.shape, 128.0)).astype(np.uint8)
-                img = np.repeat(gray[..., None], 3, axis=-1)
-                img[~v] = HOLE_RGB
-            elif v.ndim == 2:
-                img = np.repeat(v[..., None], 3, axis=-1)
-            else:
-                img = v
+            img = _panel_rgb(a, v, data.get((r, "rgb")), lambda d: depth_cmap(depth_norm(d)), flow_max)
             ax.imshow(img, interpolation="nearest", aspect="auto", extent=(0, 1, 0, 1))
             ax.set_xlim(0, 1)
             ax.set_ylim(0, 1)
 
-    # legends: depth scale, flow wheel, mask codes
-    ly = TOP_PX + len(rows) * (ph + GAP_PX) + 18
+    _draw_legends(fig, axes_at, width, height, TOP_PX + len(rows) * (ph + GAP_PX) + 18, depth_norm,
+                  depth_cmap, flow_max)
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, dpi=DPI, facecolor="white")
+    return sheet
+
+
+def _checked_inputs(url: str, key: str | None, out: str | Path, panel_px: int) -> tuple[Any, str, Path]:
+    """(complete trajectory group, its key, the .png path); UserError naming what is wrong."""
+    root = store.open_store(url)
+    if key is None:
+        keys = store.list_trajectories(root)
+        if not keys:
+            raise UserError(f"{url}: no complete trajectory; expected a store written by `vo-data convert`")
+        key = keys[0]
+    group = store.trajectory_group(root, key)
+    if not store.is_complete(group):
+        raise UserError(f"{url}/{key}: trajectory is incomplete; expected a complete one (rerun the stage "
+                        "that writes it)")
+    out = Path(out)
+    if out.suffix.lower() != ".png":
+        raise UserError(f"{out}: expected a .png path for the contact sheet")
+    if panel_px < 32:
+        raise UserError(f"--panel-px {panel_px}: expected at least 32")
+    return group, key, out
+
+
+def _no_flow_panel(ax: Any) -> None:
+    """A grey, labelled panel where an array has no frame (flow of the last frame)."""
+    ax.set_facecolor("#eeeeee")
+    ax.set_axis_on()
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.text(0.5, 0.5, "no flow\n(last frame)", ha="center", va="center", fontsize=8, transform=ax.transAxes)
+
+
+def _panel_rgb(array: str, v: np.ndarray, rgb: np.ndarray | None, depth_rgba: Any,
+               flow_max: float) -> np.ndarray:
+    """The (H, W, 3) uint8 picture of one panel: array ``array``'s frame ``v`` (``rgb``: the same
+    frame's colour image, under the ``valid`` holes)."""
+    if array == "depth_m":
+        return (depth_rgba(v)[..., :3] * 255).astype(np.uint8)
+    if array == "flow_px":
+        return flow_to_rgb(v, flow_max)
+    if array == "flow_mask":
+        return mask_to_rgb(v)
+    if array == "valid":
+        gray = (rgb.mean(axis=-1) if rgb is not None else np.full(v.shape, 128.0)).astype(np.uint8)
+        img = np.repeat(gray[..., None], 3, axis=-1)
+        img[~v] = HOLE_RGB
+        return img
+    return np.repeat(v[..., None], 3, axis=-1) if v.ndim == 2 else v
+
+
+def _draw_legends(fig: Any, axes_at: Any, width: float, height: float, ly: float, depth_norm: Any,
+                  depth_cmap: Any, flow_max: float) -> None:
+    """Depth scale, flow colour wheel and mask codes below the panels (``ly``: their top, px)."""
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.patches import Patch
+
     cax = axes_at(LEFT_PX, ly + 20, min(360, width - LEFT_PX - 20), 16)
     fig.colorbar(ScalarMappable(depth_norm, depth_cmap), cax=cax, orientation="horizontal")
     cax.set_title("depth [m] (1st-99th percentile of the shown frames; beyond: clipped)", fontsize=8, loc="left")
@@ -270,7 +295,3 @@ def preview(url: str, key: str | None, out: str | Path, frames: str | None = Non
                for code, (rgb, label) in MASK_STYLE.items()]
     fig.legend(handles=handles, loc="upper left", fontsize=8, title="flow mask", title_fontsize=8,
                bbox_to_anchor=(6 / width, 1 - (ly - 10) / height), frameon=False)
-
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, dpi=DPI, facecolor="white")
-    return sheet
