@@ -212,8 +212,9 @@ def augment(
 @app.command()
 def synth(
     out_root: str = typer.Argument(..., help="Output raw root; trajectories land in "
-                                   "OUT_ROOT/<env>/Data_easy/P000, P001, ... Locked while written "
-                                   "(a second `synth` into it is refused)."),
+                                   "OUT_ROOT/<env>/Data_easy/P000, P001, ... (Data_hard with "
+                                   "--difficulty hard). Locked while written (a second `synth` "
+                                   "into it is refused)."),
     env: str = typer.Option("Fixture", "--env", help="Environment folder name (also part of the seed)."),
     trajectories: int = typer.Option(2, "--trajectories", help="Number of trajectories P000..P<N-1>."),
     frames: int = typer.Option(40, "--frames", help="Frames per trajectory (>= 2)."),
@@ -223,6 +224,10 @@ def synth(
                                   "i / rate_hz seconds along the trajectory."),
     seed: int = typer.Option(0, "--seed", help="Seed; trajectory i of ENV is drawn from (seed, env, i). "
                              "Same seed, same bytes."),
+    difficulty: str = typer.Option("easy", "--difficulty", help="easy: rooms of textured photos at "
+                                   "walking pace (Data_easy); hard: corridors, halls, clutter, "
+                                   "low-contrast, textureless and repetitive surfaces, dim light, fast "
+                                   "drone-like manoeuvres (Data_hard; see docs/fixtures.md)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing trajectories written "
                                    "with other parameters (default: refuse; identical ones are skipped)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
@@ -251,6 +256,9 @@ def synth(
 
     check_choice("--format", fmt, ("tartanair", "euroc", "tumvi", "uzhfpv"))
     if fmt != "tartanair":
+        if difficulty not in ("easy", "Data_easy"):
+            raise UserError(f"--difficulty {difficulty}: only for --format tartanair (the {fmt} "
+                            "sequences have one kind of scene)")
         from vo_data.synth.datasets import DatasetSynthConfig, write_dataset_synth
 
         window = None
@@ -269,10 +277,11 @@ def synth(
     from vo_data.synth.writer import SynthConfig, write_synth
 
     cfg = SynthConfig(env=env, trajectories=trajectories, frames=frames, size=size, rate_hz=rate_hz,
-                      seed=seed, overwrite=overwrite)
+                      seed=seed, difficulty=difficulty, overwrite=overwrite)
     report = write_synth(out_root, cfg, progress=not quiet)
     print(f"{out_root}: {len(report.written)} trajectories written, {len(report.skipped)} already "
-          f"complete (env {env}, {frames} frames, {size}x{size} px, {rate_hz:g} Hz, seed {seed})")
+          f"complete (env {env}/{cfg.difficulty}, {frames} frames, {size}x{size} px, {rate_hz:g} Hz, "
+          f"seed {seed})")
 
 
 @app.command()

@@ -14,11 +14,17 @@ from dataclasses import dataclass
 import numpy as np
 
 from vo_data.geometry import intrinsics_matrix, relative_pose, rigid_flow
+from vo_data.synth.hard import build_hard_scene
+from vo_data.synth.layout import box_clear
 from vo_data.synth.scene import Box, Material, Scene, render_view
 from vo_data.synth.textures import PHOTOS, PLAIN
 from vo_data.synth.trajectory import LoopDrawError, Trajectory, sample_trajectory_params
 
-# Bump when anything changes the pixels a given (seed, env, index, size) produces.
+#: The difficulties ``vo-data synth`` writes (TartanAirV2's folder names).
+EASY, HARD = "Data_easy", "Data_hard"
+DIFFICULTIES = (EASY, HARD)
+# Bump when anything changes the pixels a given easy (seed, env, index, size) produces (hard
+# scenes: vo_data.synth.hard.HARD_VERSION).
 # (Re-draws for scenes without a trajectory loop changed only seeds that used to fail: still 1.)
 SYNTH_VERSION = 1
 #: Scene re-draws after the first scene of a (seed, env, index) admits no trajectory loop.
@@ -43,6 +49,15 @@ def fixture_rng(seed: int, env: str, index: int, redraw: int = 0) -> np.random.G
     return np.random.default_rng(np.random.SeedSequence(entropy))
 
 
+def hard_rng(seed: int, env: str, index: int, redraw: int = 0) -> np.random.Generator:
+    """The generator of hard trajectory ``index`` of ``env`` (re-draw ``redraw``): entropy
+    ``(seed, crc32(env), index, redraw, crc32("Data_hard"))``, a stream apart from the easy ones."""
+    if seed < 0 or index < 0 or redraw < 0:
+        raise ValueError(f"seed, index and redraw must be >= 0, got {seed}, {index}, {redraw}")
+    entropy = [seed, zlib.crc32(env.encode()), index, redraw, zlib.crc32(HARD.encode())]
+    return np.random.default_rng(np.random.SeedSequence(entropy))
+
+
 def _material(rng: np.random.Generator, names: tuple[str, ...], tile_m: tuple[float, float]) -> Material:
     name = str(rng.choice(names))
     if name in GRAY_PHOTOS or name in PLAIN:
@@ -52,26 +67,6 @@ def _material(rng: np.random.Generator, names: tuple[str, ...], tile_m: tuple[fl
         tint = np.full(3, rng.uniform(0.85, 1.0))
     return Material(name, float(rng.uniform(*tile_m)), tuple(map(float, tint)),
                     tuple(map(float, rng.uniform(0, 10, size=2))))
-
-
-def _box_clear(box: Box, path_pts: np.ndarray, boxes: list[Box], room_min: np.ndarray,
-               room_max: np.ndarray) -> bool:
-    R = box.rotation()
-    half = np.asarray(box.half)
-    local = (path_pts - np.asarray(box.center)) @ R
-    outside = np.maximum(np.abs(local) - half, 0.0)
-    if np.linalg.norm(outside, axis=1).min() < BOX_CLEARANCE_M:
-        return False
-    corners = np.array([[sx * half[0], sy * half[1], 0.0] for sx in (-1, 1) for sy in (-1, 1)]) @ R.T
-    xy = corners[:, :2] + np.asarray(box.center)[:2]
-    if (xy < room_min[:2] + 0.2).any() or (xy > room_max[:2] - 0.2).any():
-        return False
-    r = np.linalg.norm(half[:2])
-    for other in boxes:
-        d = np.linalg.norm(np.subtract(box.center[:2], other.center[:2]))
-        if d < r + np.linalg.norm(other.half[:2]) + 0.3:
-            return False
-    return True
 
 
 def build_scene(rng: np.random.Generator) -> tuple[Scene, Trajectory]:
@@ -106,7 +101,7 @@ def build_scene(rng: np.random.Generator) -> tuple[Scene, Trajectory]:
         yaw = 0.0 if rng.uniform() < 0.5 else float(rng.uniform(0, np.pi / 2))
         half = (float(half_xy[0]), float(half_xy[1]), float((z_bottom - z_top) / 2))
         box = Box(center, half, yaw, material=len(materials))
-        if _box_clear(box, path_pts, boxes, room_min, room_max):
+        if box_clear(box, path_pts, boxes, room_min, room_max, BOX_CLEARANCE_M):
             boxes.append(box)
             materials.append(_material(rng, BOX_TEXTURES, (0.8, 2.0)))
     light = (float(rng.uniform(room_min[0] / 2, room_max[0] / 2)),
@@ -127,6 +122,7 @@ class Fixture:
     height: int
     scene: Scene
     trajectory: Trajectory
+    difficulty: str = EASY
 
     @property
     def K(self) -> np.ndarray:
@@ -156,14 +152,22 @@ class Fixture:
         return rigid_flow(depth0_m, self.K, relative_pose(T_world_cam0, T_world_cam1), depth1_m=depth1_m)
 
 
-def fixture(seed: int, env: str, index: int, size: int | tuple[int, int] = 640) -> Fixture:
+def fixture(seed: int, env: str, index: int, size: int | tuple[int, int] = 640,
+            difficulty: str = EASY) -> Fixture:
     """Rebuild fixture trajectory ``index`` of ``env`` under ``seed`` (size: square px or (W, H)).
 
-    The scene and trajectory do not depend on the image size, the frame count or the rate.
+    ``difficulty``: ``Data_easy`` (:func:`build_scene`) or ``Data_hard``
+    (:func:`vo_data.synth.hard.build_hard_scene`). The scene and trajectory do not depend on the
+    image size, the frame count or the rate.
     """
     width, height = (size, size) if isinstance(size, int) else (int(size[0]), int(size[1]))
-    scene, traj = draw_scene(seed, env, index)
-    return Fixture(seed, env, index, width, height, scene, traj)
+    if difficulty == EASY:
+        scene, traj = draw_scene(seed, env, index)
+    elif difficulty == HARD:
+        scene, traj = _redrawn(lambda k: build_hard_scene(hard_rng(seed, env, index, k)), seed, env, index)
+    else:
+        raise ValueError(f"difficulty = {difficulty!r}; expected one of {DIFFICULTIES}")
+    return Fixture(seed, env, index, width, height, scene, traj, difficulty)
 
 
 def draw_scene(seed: int, env: str, index: int) -> tuple[Scene, Trajectory]:
@@ -173,9 +177,14 @@ def draw_scene(seed: int, env: str, index: int) -> tuple[Scene, Trajectory]:
     up to :data:`MAX_REDRAWS`. Deterministic: the same (seed, env, index) always takes the same
     path, and every seed that needed no re-draw gives what it gave before re-draws existed.
     """
+    return _redrawn(lambda k: build_scene(fixture_rng(seed, env, index, k)), seed, env, index)
+
+
+def _redrawn(build, seed: int, env: str, index: int) -> tuple[Scene, Trajectory]:
+    """``build(k)`` for k = 0, 1, ... until one admits a trajectory loop (at most MAX_REDRAWS)."""
     for k in range(MAX_REDRAWS + 1):
         try:
-            return build_scene(fixture_rng(seed, env, index, k))
+            return build(k)
         except LoopDrawError:
             continue
     # each draw fails with p ~ 1e-2 independently: 1e-2 ** 33 never happens

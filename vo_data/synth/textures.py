@@ -38,7 +38,16 @@ PHOTOS = {
     "retina": "retina",
 }
 PLAIN = ("plain_moon", "plain_cell")
-TEXTURE_NAMES = tuple(PHOTOS) + PLAIN
+# Hard scenes only (``vo-data synth --difficulty hard``): photographs at a fraction of their
+# contrast, a truly uniform surface, and repetitive patterns (regular tiles, stripes, a checker,
+# a dot lattice: corners KLT can mistake for their neighbours; stripes also give edges with no
+# corner at all). Procedural patterns are drawn by hand: they are a few lines of numpy.
+LOW_CONTRAST = ("low_brick", "low_gravel", "low_page", "low_camera", "low_grass", "low_moon")
+LOW_CONTRAST_GAIN = 0.18
+FLAT = ("flat",)
+PATTERNS = ("tiles", "stripes", "checker", "dots")
+HARD_TEXTURES = LOW_CONTRAST + FLAT + PATTERNS
+TEXTURE_NAMES = tuple(PHOTOS) + PLAIN + HARD_TEXTURES
 PLAIN_CONTRAST = 0.03
 CHUNK = 4096  # samples per parallel work item
 MAX_SIDE = 512
@@ -70,6 +79,29 @@ def _photo(fn_name: str) -> np.ndarray:
     return img.astype(np.float32) / 255.0
 
 
+def _pattern(name: str, n: int = MAX_SIDE) -> np.ndarray:
+    """(n, n, 3) float32 grey procedural pattern; each is an integer number of periods of a
+    mirror-symmetric cell, so the mirrored tiling stays regular across tile borders."""
+    y, x = np.mgrid[0:n, 0:n].astype(np.float64) + 0.5
+    if name == "tiles":  # 8 x 8 tiles with 3 px grout on each side, each tile a fixed brightness
+        cell = 64
+        shade = 0.55 + 0.08 * np.random.default_rng(12345).uniform(-1, 1, size=(n // cell, n // cell))
+        g = np.kron(shade, np.ones((cell, cell)))
+        grout = (np.minimum(x % cell, cell - x % cell) < 3) | (np.minimum(y % cell, cell - y % cell) < 3)
+        g = np.where(grout, 0.25, g)
+    elif name == "stripes":  # bars 16 px wide, period 32 px
+        g = np.where((x // 16) % 2 == 0, 0.3, 0.7)
+    elif name == "checker":  # 16 px squares
+        g = np.where(((x // 16) + (y // 16)) % 2 == 0, 0.3, 0.7)
+    elif name == "dots":  # a square lattice of discs, period 32 px, radius 6 px
+        d = np.hypot(x % 32 - 16, y % 32 - 16)
+        g = np.where(d < 6, 0.25, 0.65)
+    else:  # pragma: no cover - names come from PATTERNS
+        raise ValueError(name)
+    g = cv2.GaussianBlur(g.astype(np.float32), (0, 0), 0.8)  # printed, not razor sharp
+    return np.repeat(g[..., None], 3, axis=2)
+
+
 @lru_cache(maxsize=None)
 def load_texture(name: str) -> Texture:
     """The named texture's mip pyramid (cached per process). Names: :data:`TEXTURE_NAMES`."""
@@ -80,6 +112,13 @@ def load_texture(name: str) -> Texture:
         img = cv2.GaussianBlur(img, (0, 0), 6.0)
         g = img.mean(axis=2, keepdims=True)
         img = np.repeat(0.5 + PLAIN_CONTRAST * (g - g.mean()) / (g.std() + 1e-6), 3, axis=2)
+    elif name in LOW_CONTRAST:  # the grey photograph, its deviations from the mean scaled down
+        g = _photo(PHOTOS[name.removeprefix("low_")]).mean(axis=2, keepdims=True)
+        img = np.repeat(np.clip(0.5 + LOW_CONTRAST_GAIN * (g - g.mean()), 0, 1), 3, axis=2)
+    elif name in FLAT:
+        img = np.full((4, 4, 3), 0.5, np.float32)
+    elif name in PATTERNS:
+        img = _pattern(name)
     else:
         raise ValueError(f"unknown texture {name!r}; expected one of {TEXTURE_NAMES}")
     scale = MAX_SIDE / max(img.shape[:2])

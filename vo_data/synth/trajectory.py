@@ -8,6 +8,11 @@ arc length ``s(t)`` is integrated in closed form. The camera looks at the loop p
 rolled by small smooth sinusoids: a look-at of a target that moves smoothly ahead of the camera.
 Looking at a chord rather than along the tangent keeps the turn rate bounded in tight curves. Poses are NED body poses
 (x forward, y right, z down); :meth:`Trajectory.pose_at` gives OpenCV-axes camera poses.
+
+Hard trajectories (:class:`HardTrajectoryParams`, ``vo-data synth --difficulty hard``) add drone-like
+manoeuvres on top: :class:`Bursts` of fast yaw / pitch / roll excursions (a look-around that
+goes and comes back, up to several rad/s) and speed dashes, periodic smooth bumps whose
+integral (for the arc length) is closed-form too.
 """
 
 from __future__ import annotations
@@ -55,6 +60,48 @@ def random_sinusoids(rng: np.random.Generator, n: int, total_amp: float, period_
 
 
 @dataclass(frozen=True)
+class Bursts:
+    """Periodic smooth bumps: ``f(t) = sum_k amp_k b((t mod period_s - start_k) / dur_k)`` with
+    ``b(x) = sin(pi x)**4`` on [0, 1] and 0 elsewhere (zero value, slope and curvature at both ends,
+    so f is C2; its peak slope is about 4.08 amp / dur). Every bump lies inside one period.
+    """
+
+    period_s: float
+    start_s: tuple[float, ...]
+    dur_s: tuple[float, ...]
+    amp: tuple[float, ...]
+
+    def _x(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        t = np.asarray(t, dtype=np.float64)
+        n = np.floor(t / self.period_s)
+        r = (t - n * self.period_s)[..., None]
+        return n, np.clip((r - np.asarray(self.start_s)) / np.asarray(self.dur_s), 0.0, 1.0)
+
+    def value(self, t: np.ndarray) -> np.ndarray:
+        """f(t) for times in seconds (any shape)."""
+        _, x = self._x(t)
+        return (np.asarray(self.amp) * np.sin(np.pi * x) ** 4).sum(-1)
+
+    def integral(self, t: np.ndarray) -> np.ndarray:
+        """Integral of f from 0 to t, in closed form (sin^4 = 3/8 - cos 2u / 2 + cos 4u / 8)."""
+        n, x = self._x(t)
+        a, d = np.asarray(self.amp), np.asarray(self.dur_s)
+        part = 3 * x / 8 - np.sin(2 * np.pi * x) / (4 * np.pi) + np.sin(4 * np.pi * x) / (32 * np.pi)
+        return n * (a * d).sum() * 3 / 8 + (a * d * part).sum(-1)
+
+
+def random_bursts(rng: np.random.Generator, n: int, period_s: float, amp: tuple[float, float],
+                  dur_s: tuple[float, float], signed: bool = True) -> Bursts:
+    """``n`` bumps at non-overlapping random times of one ``period_s``, amplitudes uniform in
+    ``amp`` (random sign when ``signed``), durations uniform in ``dur_s``."""
+    dur = rng.uniform(*dur_s, size=n)
+    gaps = rng.dirichlet(np.ones(n + 1)) * max(period_s - dur.sum(), 0.0)
+    start = np.cumsum(gaps[:n]) + np.concatenate([[0.0], np.cumsum(dur)[:-1]])
+    a = rng.uniform(*amp, size=n) * (np.where(rng.uniform(size=n) < 0.5, -1.0, 1.0) if signed else 1.0)
+    return Bursts(float(period_s), tuple(map(float, start)), tuple(map(float, dur)), tuple(map(float, a)))
+
+
+@dataclass(frozen=True)
 class TrajectoryParams:
     """Everything that defines a trajectory.
 
@@ -77,6 +124,22 @@ class TrajectoryParams:
     roll_rad: Sinusoids
     pitch_bias_rad: float = -0.1
     lookahead_m: float = 2.0
+
+
+@dataclass(frozen=True)
+class HardTrajectoryParams(TrajectoryParams):
+    """A hard trajectory: :class:`TrajectoryParams` plus manoeuvres.
+
+    Attributes:
+        speed_bursts: speed dashes, relative to ``speed_mean_mps`` (added to the speed).
+        yaw_bursts, pitch_bursts, roll_bursts: fast attitude excursions (radians), added to the
+            smooth wander.
+    """
+
+    speed_bursts: Bursts | None = None
+    yaw_bursts: Bursts | None = None
+    pitch_bursts: Bursts | None = None
+    roll_bursts: Bursts | None = None
 
 
 class Trajectory:
@@ -109,11 +172,23 @@ class Trajectory:
     def arc_length(self, t: np.ndarray) -> np.ndarray:
         """Distance travelled along the loop by time t (metres)."""
         t = np.asarray(t, dtype=np.float64)
-        return self.params.speed_mean_mps * (t + self.params.speed.integral(t))
+        rel = t + self.params.speed.integral(t)
+        dash = getattr(self.params, "speed_bursts", None)
+        if dash is not None:
+            rel = rel + dash.integral(t)
+        return self.params.speed_mean_mps * rel
 
     def speed_mps(self, t: np.ndarray) -> np.ndarray:
         """Speed along the loop at time t."""
-        return self.params.speed_mean_mps * (1.0 + self.params.speed.value(t))
+        rel = 1.0 + self.params.speed.value(t)
+        dash = getattr(self.params, "speed_bursts", None)
+        if dash is not None:
+            rel = rel + dash.value(t)
+        return self.params.speed_mean_mps * rel
+
+    def _burst(self, name: str, t: np.ndarray) -> np.ndarray | float:
+        b = getattr(self.params, name, None)
+        return 0.0 if b is None else b.value(t)
 
     def theta_of_arc(self, s_m: np.ndarray) -> np.ndarray:
         """Loop parameter at arc length s_m (any real; the loop repeats every perimeter)."""
@@ -139,16 +214,38 @@ class Trajectory:
         t = np.asarray(t, dtype=np.float64)
         s = self.arc_length(t)
         p = self.params
-        yaw = self.heading_of_arc(s) + p.yaw_rad.value(t)
-        pitch = p.pitch_bias_rad + p.pitch_rad.value(t)
-        roll = p.roll_rad.value(t)
-        euler = np.stack([yaw, pitch, roll], axis=-1).reshape(-1, 3)
+        yaw = self.heading_of_arc(s) + p.yaw_rad.value(t) + self._burst("yaw_bursts", t)
+        pitch = p.pitch_bias_rad + p.pitch_rad.value(t) + self._burst("pitch_bursts", t)
+        roll = p.roll_rad.value(t) + self._burst("roll_bursts", t)
+        euler = np.stack(np.broadcast_arrays(yaw, pitch, roll), axis=-1).reshape(-1, 3)
         R = Rotation.from_euler("ZYX", euler).as_matrix().reshape(t.shape + (3, 3))
         return se3(R, self.loop_point(self.theta_of_arc(s)))
 
     def pose_at(self, t: np.ndarray) -> np.ndarray:
         """(...,4,4) ``T_world_cam``: camera-to-world, OpenCV camera axes, NED world."""
         return ned_body_to_opencv(self.body_pose_at(t))
+
+
+@dataclass(frozen=True)
+class MotionRanges:
+    """The ranges :func:`sample_trajectory_params` draws a trajectory's motion from (amplitudes are
+    the sums over a sinusoid group, periods uniform in the range)."""
+
+    speed_mean_mps: tuple[float, float] = (0.6, 1.0)
+    speed_amp: float = 0.85
+    speed_period_s: tuple[float, float] = (4.0, 14.0)
+    yaw_amp_rad: float = 0.5
+    yaw_period_s: tuple[float, float] = (3.0, 10.0)
+    pitch_amp_rad: float = 0.25
+    pitch_period_s: tuple[float, float] = (4.0, 12.0)
+    roll_amp_rad: float = 0.08
+    roll_period_s: tuple[float, float] = (3.0, 9.0)
+    pitch_bias_rad: tuple[float, float] = (-0.2, 0.0)
+    lookahead_m: tuple[float, float] = (1.5, 3.0)
+
+
+#: The easy fixtures' motion (``Data_easy``).
+EASY_MOTION = MotionRanges()
 
 
 class LoopDrawError(RuntimeError):
@@ -159,7 +256,8 @@ def sample_trajectory_params(rng: np.random.Generator, room_min: np.ndarray, roo
                              wall_margin_m: float = 0.8, floor_margin_m: float = 0.6,
                              ceiling_margin_m: float = 0.5, harmonics: int = 3,
                              max_turn_rad_per_m: float = MAX_TURN_RAD_PER_M,
-                             draws: int = LOOP_DRAWS) -> TrajectoryParams:
+                             draws: int = LOOP_DRAWS, motion: MotionRanges = EASY_MOTION,
+                             ) -> TrajectoryParams:
     """Random trajectory parameters whose loop stays ``*_margin_m`` inside the room.
 
     Loops whose look-at heading turns faster than ``max_turn_rad_per_m`` somewhere (tight curves
@@ -188,13 +286,13 @@ def sample_trajectory_params(rng: np.random.Generator, room_min: np.ndarray, roo
             center=tuple(map(float, center)),
             cos_coef=tuple(tuple(map(float, r)) for r in A),
             sin_coef=tuple(tuple(map(float, r)) for r in B),
-            speed_mean_mps=float(rng.uniform(0.6, 1.0)),
-            speed=random_sinusoids(rng, 3, 0.85, (4.0, 14.0)),
-            yaw_rad=random_sinusoids(rng, 3, 0.5, (3.0, 10.0)),
-            pitch_rad=random_sinusoids(rng, 2, 0.25, (4.0, 12.0)),
-            roll_rad=random_sinusoids(rng, 2, 0.08, (3.0, 9.0)),
-            pitch_bias_rad=float(rng.uniform(-0.2, 0.0)),
-            lookahead_m=float(rng.uniform(1.5, 3.0)),
+            speed_mean_mps=float(rng.uniform(*motion.speed_mean_mps)),
+            speed=random_sinusoids(rng, 3, motion.speed_amp, motion.speed_period_s),
+            yaw_rad=random_sinusoids(rng, 3, motion.yaw_amp_rad, motion.yaw_period_s),
+            pitch_rad=random_sinusoids(rng, 2, motion.pitch_amp_rad, motion.pitch_period_s),
+            roll_rad=random_sinusoids(rng, 2, motion.roll_amp_rad, motion.roll_period_s),
+            pitch_bias_rad=float(rng.uniform(*motion.pitch_bias_rad)),
+            lookahead_m=float(rng.uniform(*motion.lookahead_m)),
         )
         traj = Trajectory(params)
         s = np.linspace(0, traj.perimeter_m, 2048, endpoint=False)

@@ -1,6 +1,6 @@
 """`vo-data synth`: write fixture trajectories to disk in the exact TartanAirV2 layout.
 
-``OUT_ROOT/<env>/Data_easy/P000/`` gets ``image_lcam_front/``, ``depth_lcam_front/``,
+``OUT_ROOT/<env>/Data_easy/P000/`` (``Data_hard`` for the hard scenes) gets ``image_lcam_front/``, ``depth_lcam_front/``,
 ``flow_lcam_front/`` (``000000_000001_flow.png`` ...) and ``pose_lcam_front.txt``, encoded by
 :mod:`vo_data.tartanair`, and nothing else: a real download looks the same. Frame i is rendered at
 ``t = i / rate_hz`` seconds along the trajectory.
@@ -35,7 +35,8 @@ from vo_data.errors import UserError
 from vo_data.geometry import FlowMask
 from vo_data.lock import writer_lock
 from vo_data.progress import progress_bar
-from vo_data.synth.fixture import SYNTH_VERSION, Fixture, fixture
+from vo_data.synth.fixture import DIFFICULTIES, EASY, SYNTH_VERSION, Fixture, fixture
+from vo_data.synth.hard import HARD_VERSION
 
 #: Hidden folder of OUT_ROOT holding the parameter records, ``<env>/<difficulty>/<traj>.json``.
 RECORD_DIR = ".vo-synth"
@@ -57,7 +58,9 @@ class SynthConfig:
         size: square image size in pixels (intrinsics scale with it).
         rate_hz: frame rate; frame i is rendered at i / rate_hz seconds.
         seed: base seed; trajectory i of env is drawn from (seed, env, i).
-        difficulty: the ``Data_*`` folder name.
+        difficulty: ``easy`` or ``hard`` (or their folder names ``Data_easy``, ``Data_hard``,
+            which it is normalised to): the easy scenes or the hard ones
+            (:mod:`vo_data.synth.hard`).
         overwrite: replace existing trajectories written with other parameters (or not by synth).
     """
 
@@ -67,15 +70,18 @@ class SynthConfig:
     size: int = 128
     rate_hz: float = 10.0
     seed: int = 0
-    difficulty: str = "Data_easy"
+    difficulty: str = EASY
     overwrite: bool = False
 
     def __post_init__(self) -> None:
         if not _NAME.fullmatch(self.env):
             raise UserError(f"env = {self.env!r} is not a valid folder name; expected letters, digits, "
                             "'_', '.' or '-'")
-        if not (self.difficulty.startswith("Data_") and _NAME.fullmatch(self.difficulty)):
-            raise UserError(f"difficulty = {self.difficulty!r}; expected a folder name like Data_easy")
+        folder = self.difficulty if self.difficulty in DIFFICULTIES else f"Data_{self.difficulty}"
+        if folder not in DIFFICULTIES:
+            raise UserError(f"difficulty = {self.difficulty!r}; expected easy or hard (folders "
+                            f"{', '.join(DIFFICULTIES)})")
+        object.__setattr__(self, "difficulty", folder)
         check_range("trajectories", self.trajectories, 1, 1000)
         check_range("frames", self.frames, 2, 999_999)
         check_range("size", self.size, 8, 4096)
@@ -97,10 +103,14 @@ def trajectory_name(index: int) -> str:
 
 
 def synth_record(cfg: SynthConfig, index: int) -> dict:
-    """The parameters recorded for trajectory ``index`` (everything its bytes depend on)."""
-    return {"generator": "vo_data.synth", "synth_version": SYNTH_VERSION, "seed": cfg.seed,
-            "env": cfg.env, "index": index, "frames": cfg.frames, "size": cfg.size,
-            "rate_hz": cfg.rate_hz, "camera": ta.DEFAULT_CAMERA}
+    """The parameters recorded for trajectory ``index`` (everything its bytes depend on; an easy
+    trajectory's record is what it was before hard scenes existed)."""
+    rec = {"generator": "vo_data.synth", "synth_version": SYNTH_VERSION, "seed": cfg.seed,
+           "env": cfg.env, "index": index, "frames": cfg.frames, "size": cfg.size,
+           "rate_hz": cfg.rate_hz, "camera": ta.DEFAULT_CAMERA}
+    if cfg.difficulty != EASY:
+        rec.update(difficulty=cfg.difficulty, hard_version=HARD_VERSION)
+    return rec
 
 
 def encodable_flow_mask(flow_px: np.ndarray, flow_mask: np.ndarray) -> np.ndarray:
@@ -247,7 +257,8 @@ def _write_synth(out_root: Path, cfg: SynthConfig, progress: bool) -> SynthRepor
                 speed = bar.tasks[0].speed
                 bar.update(task, fps=f"{speed:.1f} fr/s" if speed else "")
 
-            write_trajectory(fixture(cfg.seed, cfg.env, i, cfg.size), cfg.frames, cfg.rate_hz, partial, tick)
+            write_trajectory(fixture(cfg.seed, cfg.env, i, cfg.size, cfg.difficulty), cfg.frames,
+                             cfg.rate_hz, partial, tick)
             commit(partial, final, record_path(out_root, cfg.env, cfg.difficulty, final.name),
                    synth_record(cfg, i))
             report.written.append(final)
