@@ -19,7 +19,7 @@ from vo_data import tartanair as ta
 from vo_data.errors import UserError
 from vo_data.geometry import FlowMask, ned_body_to_opencv, project, unproject
 from vo_data.synth import fixture
-from vo_data.synth.fixture import BOX_CLEARANCE_M
+from vo_data.synth.fixture import BOX_CLEARANCE_M, EASY, HARD
 from vo_data.synth.writer import SynthConfig, write_synth
 
 SEED, ENV = 3, "TestEnv"
@@ -62,9 +62,10 @@ def _sphere_trace(scene, origin, dirs, t_max=None, eps=1e-7, steps=3000):
     return np.minimum(t, limit), done
 
 
-@pytest.fixture(scope="module")
-def fx():
-    return fixture(SEED, ENV, 0, 64)
+@pytest.fixture(scope="module", params=[EASY, HARD])
+def fx(request):
+    """Trajectory 0 at 64 px, easy and hard: both must satisfy every geometric invariant."""
+    return fixture(SEED, ENV, 0, 64, request.param)
 
 
 def test_depth_matches_independent_sphere_tracer(fx):
@@ -241,9 +242,19 @@ def test_stored_poses_and_images_equal_the_fixture(raw_root):
     np.testing.assert_array_equal(ta.read_depth(traj.depth_paths()[4]), depth)
 
 
-def test_stored_flow_equals_reprojection_from_depth_and_pose(raw_root):
-    traj = ta.discover_trajectories(raw_root)[0]
-    f = fixture(SEED, ENV, 0, 64)
+@pytest.fixture(scope="module")
+def hard_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("raw_hard")
+    write_synth(root, SynthConfig(env=ENV, trajectories=1, frames=6, size=64, rate_hz=10.0, seed=SEED,
+                                  difficulty="hard"), progress=False)
+    return root
+
+
+@pytest.mark.parametrize("root_name, difficulty", [("raw_root", EASY), ("hard_root", HARD)])
+def test_stored_flow_equals_reprojection_from_depth_and_pose(root_name, difficulty, request):
+    traj = ta.discover_trajectories(request.getfixturevalue(root_name))[0]
+    assert traj.difficulty == difficulty
+    f = fixture(SEED, ENV, 0, 64, difficulty)
     T = ned_body_to_opencv(ta.read_poses(traj.pose_path()))
     K = f.K
     n_valid = n_occ = 0
@@ -270,9 +281,10 @@ def test_stored_flow_equals_reprojection_from_depth_and_pose(raw_root):
     assert n_valid > 1000 and n_occ > 0
 
 
-def test_occlusion_codes_agree_with_independent_visibility():
+@pytest.mark.parametrize("difficulty", [EASY, HARD])
+def test_occlusion_codes_agree_with_independent_visibility(difficulty):
     # Independent occlusion: is anything between camera 1 and the frame-0 point? (sphere tracing)
-    f = fixture(SEED, ENV, 0, 96)
+    f = fixture(SEED, ENV, 0, 96, difficulty)
     K = f.K
     agree = total = n_hidden = n_hidden_found = 0
     pairs = []
@@ -564,3 +576,200 @@ def test_every_seed_env_pair_gives_a_fixture():
         for env in envs:
             f = fixture(seed, env, seed % 3, 16)
             assert f.trajectory.perimeter_m > 0
+
+
+# --- hard scenes ---------------------------------------------------------------------------
+# Hashes of easy fixtures (rendered rgb + depth at t = 0, 2.5, 7.3 s, 64 px) and of a written easy
+# tree (TestEnv, 2 trajectories x 6 frames, 64 px, seed 3), computed with the code before hard
+# scenes existed (commit b4770f3): Data_easy must stay byte-identical.
+EASY_RENDERS_BEFORE_HARD = {(3, "TestEnv", 0): "da1a5dfcf4d79b24", (0, "Fixture", 1): "651c1fb3bbc7a95e",
+                            (5, "DemoTrain", 2): "a2a195577e25bccc"}
+EASY_TREE_BEFORE_HARD = "c00463d9938aae14"
+
+
+def _tree_digest(root: Path) -> str:
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        if p.is_file():
+            h.update(str(p.relative_to(root)).encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def test_easy_fixtures_are_byte_identical_to_before_hard_scenes(tmp_path):
+    for (seed, env, index), want in EASY_RENDERS_BEFORE_HARD.items():
+        f = fixture(seed, env, index, 64)
+        h = hashlib.sha256()
+        for t in (0.0, 2.5, 7.3):
+            rgb, depth = f.render_at(t)
+            h.update(rgb.tobytes())
+            h.update(depth.tobytes())
+        assert h.hexdigest()[:16] == want, (seed, env, index)
+    write_synth(tmp_path, SynthConfig(env="TestEnv", trajectories=2, frames=6, size=64, seed=3), progress=False)
+    assert _tree_digest(tmp_path)[:16] == EASY_TREE_BEFORE_HARD
+
+
+def test_bursts_integral_value_and_peak_rate():
+    from scipy.integrate import cumulative_trapezoid
+
+    from vo_data.synth.trajectory import Bursts, random_bursts
+
+    b = random_bursts(np.random.default_rng(0), 3, 12.0, (0.4, 1.0), (0.5, 1.0))
+    assert all(s + d <= 12.0 + 1e-9 for s, d in zip(b.start_s, b.dur_s))  # every bump inside a period
+    t = np.linspace(-13.0, 30.0, 430001)
+    v = b.value(t)
+    num = cumulative_trapezoid(v, t, initial=0.0) + b.integral(t[0])
+    np.testing.assert_allclose(b.integral(t), num, atol=1e-8)
+    # periodic, continuous (also across the wrap), zero outside the bumps
+    np.testing.assert_allclose(b.value(t[:1000] + 12.0), v[:1000], atol=1e-12)
+    assert np.abs(np.diff(v)).max() < 1e-3
+    # peak slope of amp * sin(pi x)^4 over dur is (3 sqrt(3) / 4) * pi * amp / dur (about 4.08)
+    one = Bursts(10.0, (2.0,), (0.8,), (0.6,))
+    tt = np.linspace(0, 10, 200001)
+    slope = np.abs(np.gradient(one.value(tt), tt)).max()
+    assert slope == pytest.approx(3 * np.sqrt(3) / 4 * np.pi * 0.6 / 0.8, rel=1e-4)
+    np.testing.assert_allclose(one.value(np.array([1.99, 2.81, 5.0])), 0.0, atol=1e-30)
+
+
+def _angular_rate(f, ts):
+    R = f.pose_at(ts)[:, :3, :3]
+    dR = np.einsum("nji,njk->nik", R[:-1], R[1:])
+    return np.arccos(np.clip((np.trace(dR, axis1=1, axis2=2) - 1) / 2, -1, 1)) / np.diff(ts)
+
+
+def test_hard_trajectory_stays_clear_with_fast_stretches():
+    from vo_data.synth.hard import HARD_BOX_CLEARANCE_M, HARD_CEILING_MARGIN_M, HARD_WALL_MARGIN_M
+
+    ts = np.arange(0.0, 60.0, 0.05)
+    rates = {EASY: [], HARD: []}
+    speeds = []
+    for index in range(4):
+        for diff in (EASY, HARD):
+            rates[diff].append(_angular_rate(fixture(SEED, ENV, index, 16, diff), ts))
+        f = fixture(SEED, ENV, index, 16, HARD)
+        T = f.pose_at(ts)
+        p = T[:, :3, 3]
+        lo, hi = np.asarray(f.scene.room_min), np.asarray(f.scene.room_max)
+        assert (p[:, :2] > lo[:2] + HARD_WALL_MARGIN_M - 1e-6).all()
+        assert (p[:, :2] < hi[:2] - HARD_WALL_MARGIN_M + 1e-6).all()
+        assert (p[:, 2] > lo[2] + HARD_CEILING_MARGIN_M - 1e-6).all() and (p[:, 2] < hi[2]).all()
+        assert _box_sdf(f.scene, p).min() > HARD_BOX_CLEARANCE_M - 1e-2
+        R = T[:, :3, :3]
+        np.testing.assert_allclose(np.einsum("nji,njk->nik", R, R), np.broadcast_to(np.eye(3), R.shape),
+                                   atol=1e-12)
+        np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
+        speeds.append(np.linalg.norm(np.diff(p, axis=0), axis=1) / 0.05)
+    easy, hard = np.concatenate(rates[EASY]), np.concatenate(rates[HARD])
+    speed = np.concatenate(speeds)
+    # fast stretches (several rad/s: TartanAirV2's hard drone motion), but not fast all the time
+    assert np.percentile(hard, 95) > 2.0 and np.percentile(hard, 95) > 2.5 * np.percentile(easy, 95)
+    assert np.median(hard) < 1.0 and hard.max() < 10.0
+    assert np.percentile(speed, 95) > 2.0 and speed.max() < 8.0
+
+
+def _flow_by_hand(f, t0, t1):
+    """Median rigid-flow magnitude (px) from t0 to t1, reprojected from frame t0's depth by hand."""
+    K = f.K
+    T0, T1 = f.pose_at(t0), f.pose_at(t1)
+    d0 = f.render(T0)[1].astype(np.float64)
+    v, u = np.mgrid[0:f.height, 0:f.width].astype(np.float64)
+    Xc = np.stack([(u - K[0, 2]) / K[0, 0] * d0, (v - K[1, 2]) / K[1, 1] * d0, d0], -1)
+    X1 = (Xc @ T0[:3, :3].T + T0[:3, 3] - T1[:3, 3]) @ T1[:3, :3]
+    ok = X1[..., 2] > 0.05
+    u1 = K[0, 0] * X1[..., 0] / X1[..., 2] + K[0, 2]
+    v1 = K[1, 1] * X1[..., 1] / X1[..., 2] + K[1, 2]
+    return float(np.median(np.hypot(u1 - u, v1 - v)[ok]))
+
+
+def test_hard_flow_has_a_heavy_tail_at_10hz():
+    # per-frame median flow at 10 Hz, scaled to the paper's 640 px
+    med = {EASY: [], HARD: []}
+    for diff in (EASY, HARD):
+        for index in range(3):
+            f = fixture(SEED, ENV, index, 40, diff)
+            med[diff] += [_flow_by_hand(f, t, t + 0.1) * 640 / 40 for t in np.arange(0.0, 12.0, 0.5)]
+    easy, hard = np.array(med[EASY]), np.array(med[HARD])
+    assert np.percentile(hard, 90) > 60 and np.percentile(hard, 90) > 2 * np.percentile(easy, 90)
+    assert np.median(hard) < 40  # the typical frame stays trackable: the tail is the fastest stretches
+    # and the tail shrinks with the rate: the same instants at 40 Hz move a quarter as far
+    f = fixture(SEED, ENV, 0, 40, HARD)
+    t_fast = max(np.arange(0.0, 12.0, 0.5), key=lambda t: _flow_by_hand(f, t, t + 0.1))
+    assert _flow_by_hand(f, t_fast, t_fast + 0.025) < 0.4 * _flow_by_hand(f, t_fast, t_fast + 0.1)
+
+
+def test_hard_surfaces_are_low_gradient_low_contrast_and_often_dim():
+    stats = {}
+    for diff in (EASY, HARD):
+        lowg, span, mean = [], [], []
+        for index in range(3):
+            f = fixture(SEED, ENV, index, 96, diff)
+            for t in np.arange(0.0, 12.0, 1.0):
+                g = cv2.cvtColor(f.render_at(t)[0], cv2.COLOR_RGB2GRAY).astype(np.float32)
+                gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8
+                gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8
+                lowg.append((np.hypot(gx, gy) < 1.0).mean())  # under one grey level per px
+                span.append(np.percentile(g, 95) - np.percentile(g, 5))
+                mean.append(g.mean())
+        stats[diff] = np.mean(lowg), np.median(span), (np.array(mean) < 50).mean()
+    (lg_e, sp_e, dim_e), (lg_h, sp_h, dim_h) = stats[EASY], stats[HARD]
+    assert lg_h > lg_e + 0.15, stats
+    assert sp_h < 0.7 * sp_e, stats
+    assert dim_h > 0.25 and dim_e < 0.15, stats
+
+
+def test_hard_scenes_spread_over_kinds_and_surface_classes():
+    from vo_data.synth.textures import FLAT, LOW_CONTRAST, PATTERNS, PLAIN
+
+    shapes, classes, n_boxes = set(), set(), []
+    for index in range(16):
+        f = fixture(11, "Kinds", index, 16, HARD)
+        size = np.subtract(f.scene.room_max, f.scene.room_min)
+        short, long_ = sorted(size[:2])
+        shapes.add("corridor" if long_ > 3 * short else "hall" if size[2] >= 5.0 else "room")
+        n_boxes.append(len(f.scene.boxes))
+        for m in f.scene.materials:
+            classes.add("textureless" if m.texture in FLAT + PLAIN else "low" if m.texture in LOW_CONTRAST
+                        else "pattern" if m.texture in PATTERNS else "photo")
+    assert shapes == {"corridor", "hall", "room"}, shapes
+    assert classes == {"textureless", "low", "pattern", "photo"}
+    assert min(n_boxes) <= 4 and max(n_boxes) >= 10
+
+
+def test_hard_trajectories_written_as_data_hard_deterministically(tmp_path, hard_root, raw_root):
+    base = hard_root / ENV / "Data_hard"
+    assert [t.key for t in ta.discover_trajectories(hard_root)] == [f"{ENV}/Data_hard/P000"]
+    assert sorted(p.name for p in (base / "P000").iterdir()) == [
+        "depth_lcam_front", "flow_lcam_front", "image_lcam_front", "pose_lcam_front.txt"]
+    rec = json.loads((hard_root / ".vo-synth" / ENV / "Data_hard" / "P000.json").read_text())
+    assert rec["difficulty"] == "Data_hard" and rec["hard_version"] >= 1
+    again = tmp_path / "again"
+    write_synth(again, SynthConfig(env=ENV, trajectories=1, frames=6, size=64, seed=SEED, difficulty="Data_hard"),
+                progress=False)
+    assert _tree_digest(again) == _tree_digest(hard_root)  # same seed, same bytes
+    a = (base / "P000" / "image_lcam_front" / "000000_lcam_front.png").read_bytes()
+    b = (raw_root / ENV / "Data_easy" / "P000" / "image_lcam_front" / "000000_lcam_front.png").read_bytes()
+    assert a != b  # another stream than the easy scene of the same seed
+    traj = ta.discover_trajectories(hard_root)[0]
+    f = fixture(SEED, ENV, 0, 64, HARD)
+    np.testing.assert_array_equal(ta.read_rgb(traj.rgb_paths()[3], (64, 64)), f.render_at(0.3)[0])
+
+
+def test_difficulty_values():
+    assert SynthConfig(difficulty="hard").difficulty == "Data_hard"
+    assert SynthConfig(difficulty="Data_easy").difficulty == "Data_easy"
+    with pytest.raises(UserError, match="difficulty.*'medium'.*easy or hard"):
+        SynthConfig(difficulty="medium")
+    with pytest.raises(ValueError, match="difficulty"):
+        fixture(0, ENV, 0, 16, "Data_medium")
+
+
+def test_cli_synth_hard(tmp_path):
+    out = tmp_path / "cli"
+    cmd = [sys.executable, "-m", "vo_data.cli", "synth", str(out), "--env", "Cli", "--trajectories", "1",
+           "--frames", "3", "--size", "32", "--seed", "1", "--difficulty", "hard", "--quiet"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "Cli/Data_hard" in r.stdout
+    assert len(list((out / "Cli" / "Data_hard" / "P000" / "flow_lcam_front").iterdir())) == 2
+    r = subprocess.run(cmd[:-2] + ["medium"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "difficulty" in r.stderr

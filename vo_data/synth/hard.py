@@ -84,7 +84,8 @@ def _hard_material(rng: np.random.Generator, surface: str, dim: float) -> Materi
                      (PATTERNS, (0.6, 2.0)))[cls]
     name = str(rng.choice(names))
     colour = rng.uniform(0.55, 1.0, size=3)
-    tint = colour / colour.max() * rng.uniform(0.35, 1.0) * dim
+    # brightness up to 1.4: lit surfaces may saturate, as an auto-exposed camera's do
+    tint = colour / colour.max() * rng.uniform(0.6, 1.4) * dim
     return Material(name, float(rng.uniform(*tile_m)), tuple(map(float, tint)),
                     tuple(map(float, rng.uniform(0, 10, size=2))))
 
@@ -148,6 +149,6 @@ def build_hard_scene(rng: np.random.Generator) -> tuple[Scene, Trajectory]:
     light = (float(rng.uniform(room_min[0] + 0.3, room_max[0] - 0.3)),
              float(rng.uniform(room_min[1] + 0.3, room_max[1] - 0.3)), float(room_min[2] + 0.3))
     scene = Scene(tuple(map(float, room_min)), tuple(map(float, room_max)), (0, 1, 2, 3, 4, 5),
-                  tuple(boxes), tuple(materials), light, ambient=float(rng.uniform(0.03, 0.25)))
+                  tuple(boxes), tuple(materials), light, ambient=float(rng.uniform(0.15, 0.4)))
     return scene, traj
 
