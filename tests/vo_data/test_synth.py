@@ -700,7 +700,7 @@ def test_hard_flow_has_a_heavy_tail_at_10hz():
 def test_hard_surfaces_are_low_gradient_low_contrast_and_often_dim():
     stats = {}
     for diff in (EASY, HARD):
-        lowg, span, mean = [], [], []
+        lowg, local, mean = [], [], []
         for index in range(3):
             f = fixture(SEED, ENV, index, 96, diff)
             for t in np.arange(0.0, 12.0, 1.0):
@@ -708,13 +708,14 @@ def test_hard_surfaces_are_low_gradient_low_contrast_and_often_dim():
                 gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8
                 gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8
                 lowg.append((np.hypot(gx, gy) < 1.0).mean())  # under one grey level per px
-                span.append(np.percentile(g, 95) - np.percentile(g, 5))
+                m = cv2.blur(g, (5, 5))  # local contrast: the 5x5 standard deviation around each pixel
+                local.append(np.median(np.sqrt(np.maximum(cv2.blur(g * g, (5, 5)) - m * m, 0))))
                 mean.append(g.mean())
-        stats[diff] = np.mean(lowg), np.median(span), (np.array(mean) < 50).mean()
-    (lg_e, sp_e, dim_e), (lg_h, sp_h, dim_h) = stats[EASY], stats[HARD]
+        stats[diff] = np.mean(lowg), np.median(local), (np.array(mean) < 50).mean()
+    (lg_e, lc_e, dim_e), (lg_h, lc_h, dim_h) = stats[EASY], stats[HARD]
     assert lg_h > lg_e + 0.15, stats
-    assert sp_h < 0.7 * sp_e, stats
-    assert dim_h > 0.25 and dim_e < 0.15, stats
+    assert lc_h < 0.5 * lc_e, stats
+    assert dim_h > 0.2 and dim_e < 0.15, stats
 
 
 def test_hard_scenes_spread_over_kinds_and_surface_classes():

@@ -10,8 +10,9 @@ drawn from other distributions so that the frontend meets what makes TartanAirV2
   :data:`vo_data.synth.textures.LOW_CONTRAST_GAIN`), uniform and nearly uniform surfaces
   (textureless stretches), and repetitive patterns (tiles, stripes, checker, dots) that KLT can
   lock onto the wrong period of.
+  In :data:`BARE_P` of the scenes every surface is low-contrast or textureless.
 - **Light**: a low ambient floor, the light anywhere under the ceiling (far corners stay dark),
-  materials from dark to bright, and in about a third of the scenes everything dimmed (few grey
+  materials from dark to bright, and in :data:`DIM_P` of the scenes everything dimmed (few grey
   levels: the 8-bit quantisation and the sensor noise of the ``blur_noise`` regime dominate).
 - **Motion** (:data:`HARD_MOTION` plus :class:`vo_data.synth.trajectory.Bursts`): faster flight,
   quicker attitude wander, fast look-around manoeuvres of several rad/s and speed dashes, boxes
@@ -61,18 +62,22 @@ HARD_MOTION = MotionRanges(
     roll_amp_rad=0.12, roll_period_s=(3.0, 8.0), pitch_bias_rad=(-0.35, 0.1), lookahead_m=(1.5, 3.0))
 #: Manoeuvres repeat every BURST_PERIOD_S: (count, amplitude range, duration range in s).
 BURST_PERIOD_S = 12.0
-YAW_BURSTS = (3, (0.4, 1.0), (0.5, 1.0))       # rad: peak rates about 1.6-8 rad/s
+YAW_BURSTS = (3, (0.3, 0.8), (0.5, 1.0))       # rad: peak rates about 1.2-6.5 rad/s
 PITCH_BURSTS = (2, (0.15, 0.45), (0.5, 1.0))
 ROLL_BURSTS = (2, (0.15, 0.5), (0.4, 1.0))
 SPEED_BURSTS = (2, (0.8, 1.8), (1.0, 2.5))     # x speed_mean_mps, added
-DIM_P = 0.3             # share of scenes with every surface dimmed
-DIM_GAIN = (0.3, 0.6)   # the dimming factor
+DIM_P = 0.2             # share of scenes with every surface dimmed
+DIM_GAIN = (0.35, 0.65)  # the dimming factor
+#: Share of "bare" scenes: every surface low-contrast or textureless (after histogram
+#: equalisation FAST 20 still finds tens to hundreds of corners there, FAST 50-80 a handful).
+BARE_P = 0.3
 #: Surface classes and their shares per surface kind: photo, low contrast, textureless, pattern.
 SURFACE_P = {
     "wall": (0.3, 0.25, 0.25, 0.2),
     "floor": (0.35, 0.25, 0.15, 0.25),
     "ceiling": (0.0, 0.1, 0.6, 0.3),
     "box": (0.35, 0.25, 0.2, 0.2),
+    "bare": (0.0, 0.55, 0.45, 0.0),
 }
 PHOTO_NAMES = tuple(sorted(PHOTOS))
 TEXTURELESS = FLAT + PLAIN
@@ -124,8 +129,12 @@ def build_hard_scene(rng: np.random.Generator) -> tuple[Scene, Trajectory]:
     path_pts = traj.loop_point(np.linspace(0, 2 * np.pi, 2048, endpoint=False))
 
     dim = float(rng.uniform(*DIM_GAIN)) if rng.uniform() < DIM_P else 1.0
-    walls = [_hard_material(rng, "wall", dim) for _ in range(4)]
-    materials = walls + [_hard_material(rng, "ceiling", dim), _hard_material(rng, "floor", dim)]
+    bare = rng.uniform() < BARE_P
+
+    def surface(kind: str) -> Material:
+        return _hard_material(rng, "bare" if bare else kind, dim)
+
+    materials = [surface("wall") for _ in range(4)] + [surface("ceiling"), surface("floor")]
     (n_lo, n_hi), half_range, pillar_p = KIND_BOXES[kind]
     n_boxes = int(rng.integers(n_lo, n_hi + 1))
     boxes: list[Box] = []
@@ -145,7 +154,7 @@ def build_hard_scene(rng: np.random.Generator) -> tuple[Scene, Trajectory]:
                   material=len(materials))
         if box_clear(box, path_pts, boxes, room_min, room_max, HARD_BOX_CLEARANCE_M):
             boxes.append(box)
-            materials.append(_hard_material(rng, "box", dim))
+            materials.append(surface("box"))
     light = (float(rng.uniform(room_min[0] + 0.3, room_max[0] - 0.3)),
              float(rng.uniform(room_min[1] + 0.3, room_max[1] - 0.3)), float(room_min[2] + 0.3))
     scene = Scene(tuple(map(float, room_min)), tuple(map(float, room_max)), (0, 1, 2, 3, 4, 5),
