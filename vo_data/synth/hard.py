@@ -36,11 +36,11 @@ from vo_data.synth.trajectory import (HardTrajectoryParams, MotionRanges, Trajec
 #: Bump when anything changes the pixels a hard (seed, env, index, size) produces.
 HARD_VERSION = 1
 KINDS = ("room", "corridor", "hall", "storage")
-KIND_P = (0.3, 0.25, 0.2, 0.25)
+KIND_P = (0.35, 0.2, 0.2, 0.25)
 #: Room size ranges per kind (long side, short side, height), metres.
 KIND_SIZE = {
     "room": ((7.0, 12.0), (6.0, 10.0), (2.8, 4.0)),
-    "corridor": ((12.0, 20.0), (3.0, 4.0), (2.6, 3.4)),
+    "corridor": ((12.0, 20.0), (3.5, 5.0), (2.6, 3.4)),
     "hall": ((16.0, 26.0), (12.0, 20.0), (5.0, 9.0)),
     "storage": ((8.0, 13.0), (7.0, 11.0), (3.0, 5.0)),
 }
@@ -70,7 +70,7 @@ DIM_P = 0.2             # share of scenes with every surface dimmed
 DIM_GAIN = (0.35, 0.65)  # the dimming factor
 #: Share of "bare" scenes: every surface low-contrast or textureless (after histogram
 #: equalisation FAST 20 still finds tens to hundreds of corners there, FAST 50-80 a handful).
-BARE_P = 0.3
+BARE_P = 0.2
 #: Surface classes and their shares per surface kind: photo, low contrast, textureless, pattern.
 SURFACE_P = {
     "wall": (0.3, 0.25, 0.25, 0.2),

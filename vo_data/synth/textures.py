@@ -43,7 +43,7 @@ PLAIN = ("plain_moon", "plain_cell")
 # a dot lattice: corners KLT can mistake for their neighbours; stripes also give edges with no
 # corner at all). Procedural patterns are drawn by hand: they are a few lines of numpy.
 LOW_CONTRAST = ("low_brick", "low_gravel", "low_page", "low_camera", "low_grass", "low_moon")
-LOW_CONTRAST_GAIN = 0.18
+LOW_CONTRAST_GAIN = 0.25
 FLAT = ("flat",)
 PATTERNS = ("tiles", "stripes", "checker", "dots")
 HARD_TEXTURES = LOW_CONTRAST + FLAT + PATTERNS
