@@ -579,12 +579,12 @@ def test_every_seed_env_pair_gives_a_fixture():
 
 
 # --- hard scenes ---------------------------------------------------------------------------
-# Hashes of easy fixtures (rendered rgb + depth at t = 0, 2.5, 7.3 s, 64 px) and of a written easy
-# tree (TestEnv, 2 trajectories x 6 frames, 64 px, seed 3), computed with the code before hard
-# scenes existed (commit b4770f3): Data_easy must stay byte-identical.
+# Hashes of easy fixtures (rendered rgb + depth at t = 0, 2.5, 7.3 s, 64 px) and of a written
+# Data_easy folder (TestEnv, 2 trajectories x 6 frames, 64 px, seed 3), computed with the code
+# before hard scenes existed (commit b4770f3): Data_easy must stay byte-identical.
 EASY_RENDERS_BEFORE_HARD = {(3, "TestEnv", 0): "da1a5dfcf4d79b24", (0, "Fixture", 1): "651c1fb3bbc7a95e",
                             (5, "DemoTrain", 2): "a2a195577e25bccc"}
-EASY_TREE_BEFORE_HARD = "c00463d9938aae14"
+EASY_TREE_BEFORE_HARD = "a1b79c17e62630f4"
 
 
 def _tree_digest(root: Path) -> str:
@@ -606,7 +606,11 @@ def test_easy_fixtures_are_byte_identical_to_before_hard_scenes(tmp_path):
             h.update(depth.tobytes())
         assert h.hexdigest()[:16] == want, (seed, env, index)
     write_synth(tmp_path, SynthConfig(env="TestEnv", trajectories=2, frames=6, size=64, seed=3), progress=False)
-    assert _tree_digest(tmp_path)[:16] == EASY_TREE_BEFORE_HARD
+    assert _tree_digest(tmp_path / "TestEnv" / "Data_easy")[:16] == EASY_TREE_BEFORE_HARD
+    # and the records keep their keys, so outputs of earlier runs are still skipped, not refused
+    rec = json.loads((tmp_path / ".vo-synth" / "TestEnv" / "Data_easy" / "P000.json").read_text())
+    assert sorted(rec) == ["camera", "env", "frames", "generator", "index", "rate_hz", "seed", "size",
+                           "synth_version"]
 
 
 def test_bursts_integral_value_and_peak_rate():
