@@ -10,9 +10,9 @@
 # Only what differs from vo_rl.rl.train.TrainConfig's defaults (the paper's) is written here.
 
 train:
-  total_steps: 196608          # 6 x 32768: six PPO updates of n_envs x n_steps transitions
+  total_steps: 20480           # 40 PPO updates of n_envs x n_steps = 512 transitions
   n_envs: 2                    # one env per core
-  checkpoint_every: 32768
+  checkpoint_every: 2048
   keep_checkpoints: 2
   splits:
     train: ["HardTrain*"]      # one sequence per training environment, at 10, 20 and 40 Hz
@@ -20,9 +20,9 @@ train:
   env:
     reward: {s: 1.0}
   ppo:
-    n_steps: 1024              # rollout per env: 2 x 1024 = 2048 transitions per update
-    batch_size: 256
-    n_epochs: 5
+    n_steps: 256               # rollout per env: 2 x 256 = 512 transitions per update (many small
+    batch_size: 128            # updates: a small budget learns more from 40 updates than from 10)
+    n_epochs: 10
     lr_start: 3.0e-4
     lr_end: 3.0e-5
 
@@ -46,7 +46,7 @@ tiny_s3:
   env: {reward: {s: 3.0}}
 
 pretrain:
-  steps: 4000
+  steps: 1500
   batch_size: 32
   buffer_size: 512             # replay memory ~ 2 x buffer_size x H x W bytes (0.4 GB at 640 px)
   learning_starts: 128
@@ -54,17 +54,19 @@ pretrain:
 pipeline:
   difficulty: hard             # vo-data synth --difficulty (Data_hard trajectories)
   size: 640                    # px, the paper's TartanAirV2 resolution (runtime budget binds only there)
-  frames: 60                   # per trajectory at 10 Hz (6 s; 120 at 20 Hz, 240 at 40 Hz)
-  train_envs: 6                # HardTrain00..05, one trajectory each
-  test_envs: 2                 # HardTest00..01 (seed + 1000: scenes no training env shares)
+  frames: 30                   # per trajectory at 10 Hz (3 s; 60 at 20 Hz, 120 at 40 Hz)
+  train_envs: 4                # HardTrain00..03, one trajectory each
+  test_envs: 3                 # HardTest00..02 (seed + 1000: scenes no training env shares)
   seed: 0
   rates_hz: [10, 20, 40]
   s: [1, 3]
   sections: {1: s1, 3: s3}     # config section of the PPO runs at each s
   rl_seeds: [0, 1, 2]
-  pretrain_steps: 4000
-  pso: {budget: 120, particles: 12}
-  headroom_grid: ""            # "" = vo-rl headroom's default 120-point grid
+  pretrain_steps: 1500
+  pso: {budget: 40, particles: 8}
+  headroom_grid: ""            # test split: "" = vo-rl headroom's default 120-point grid
+  # training split (PSO's check): 5 x 3 x 3 = 45 points, a third of the default's cost
+  headroom_train_grid: "10,20,40,80,160:11,15,21:0.99,2.01,3.0"
   headroom_rates_hz: [20]      # the goal is stated at 20 Hz
   workers: 2
   data_dir: data/experiment
@@ -83,6 +85,7 @@ pipeline_tiny:
   pretrain_steps: 40
   pso: {budget: 4, particles: 2}
   headroom_grid: "20,60:7,15:1.0"
+  headroom_train_grid: "20,60:7,15:1.0"
   headroom_rates_hz: [20]
   data_dir: data/experiment_tiny
   runs_dir: runs/experiment_tiny

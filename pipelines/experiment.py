@@ -115,17 +115,18 @@ def steps(p: dict) -> list[tuple[str, list[str]]]:
                      "--quiet"]))
     hr = ["--s", *map(lambda v: f"{v:g}", s_values), "--config", cfg, "--workers", workers,
           "--seed", str(seed), "--quiet"]
-    if p.get("headroom_grid"):
-        hr += ["--grid", str(p["headroom_grid"])]
+    grid_test = ["--grid", str(p["headroom_grid"])] if p.get("headroom_grid") else []
+    train_grid = p.get("headroom_train_grid", p.get("headroom_grid"))
+    grid_train = ["--grid", str(train_grid)] if train_grid else []
     # Training split: every rate pooled, PSO's schedule seed, the PSO results as references, so PSO
     # is held against the grid's best static setting on exactly its own objective's frames.
     out.append(("Headroom on the training split, pooled as PSO plays it, PSO results as references",
                 ["vo-rl", "headroom", *data, "--split", "train", "--out", f"{results}/headroom_train",
                  "--pooled", "--rates", *map(str, rates), "--reference", "openvins",
-                 *[a for s in s_values for a in ("--reference", pso_path(p, s))], *hr]))
+                 *[a for s in s_values for a in ("--reference", pso_path(p, s))], *hr, *grid_train]))
     out.append(("Headroom on the unseen test split",
                 ["vo-rl", "headroom", *data, "--split", "test", "--out", f"{results}/headroom",
-                 "--rates", *map(str, p["headroom_rates_hz"]), *hr]))
+                 "--rates", *map(str, p["headroom_rates_hz"]), *hr, *grid_test]))
     policies = [a for s in s_values for rs in p["rl_seeds"] for a in ("--policy", f"RL={rl_run(p, s, int(rs))}")]
     policies += [a for s in s_values for a in ("--policy", pso_path(p, s))]
     out.append(("Evaluate RL vs PSO vs OpenVINS defaults on the unseen test split",
