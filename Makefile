@@ -25,12 +25,12 @@ TRAIN_OUT ?= runs/train
 ENCODER ?=
 TRAIN_ARGS ?=
 
-.PHONY: venv demo experiment test test-fast upsample augment train bench clean-demo help
+.PHONY: venv demo experiment test test-all test-fast upsample augment train bench clean-demo help
 
 help:
 	@echo "make demo      run the whole pipeline on generated fixture scenes"
 	@echo "make experiment [EXPERIMENT_ARGS='--tiny']  the paper's protocol on hard scenes (docs/experiment.md)"
-	@echo "make test      run the test suite (slow tests included)"
+	@echo "make test      run the test suite (slow tests included, long ones not: make test-all)"
 	@echo "make upsample RATE=40 [IN=...] [OUT=...]"
 	@echo "make augment REGIME=blur [STORE=...]"
 	@echo "make train TRAIN_DATA='a.zarr b.zarr' ENCODER=DIR [TRAIN_SECTION=demo] [TRAIN_OUT=runs/NAME] [TRAIN_ARGS='--resume']"
@@ -47,10 +47,13 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 test: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not long"
+
+test-all: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q -m "not slow and not long"
 
 demo: $(STAMP)
 	$(BIN)/python pipelines/demo.py

@@ -569,11 +569,21 @@ def test_more_seeds_that_used_to_fail(monkeypatch):
     _check_redrawn(monkeypatch, USED_TO_FAIL_SLOW)
 
 
+SWEEP_ENVS = ("Fixture", "HardCheck", "Test", "Train", "Office")
+
+
 @pytest.mark.slow
+def test_the_first_seeds_give_a_fixture_for_every_env():
+    for seed in range(5):  # 25 (seed, env) pairs, the default suite's share of the sweep below
+        for env in SWEEP_ENVS:
+            f = fixture(seed, env, seed % 3, 16)
+            assert f.trajectory.perimeter_m > 0
+
+
+@pytest.mark.long
 def test_every_seed_env_pair_gives_a_fixture():
-    envs = ("Fixture", "HardCheck", "Test", "Train", "Office")
     for seed in range(40):  # 200 (seed, env) pairs: about 2 of them need a re-draw
-        for env in envs:
+        for env in SWEEP_ENVS:
             f = fixture(seed, env, seed % 3, 16)
             assert f.trajectory.perimeter_m > 0
 
