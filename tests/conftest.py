@@ -2,10 +2,14 @@
 
 ``make_fixture_store`` runs ``vo_data.synth`` (fixture scenes) -> ``convert`` -> ``augment`` (the
 three regime streams) into a folder; ``fixture_store`` is one such store per test session.
+``make_real_store`` writes a fixture sequence in a real dataset's layout and converts it; ``euroc``
+and ``uzh`` are the VIO tests' sequences, ``rl_runs`` a tiny `vo-rl train` run (session-scoped:
+the EuRoC render takes most of the time and every VIO test file reads the same store).
 """
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import pytest
@@ -83,3 +87,58 @@ def sigkill_when(proc, ready, timeout_s: float = 120.0, poll_s: float = 0.002) -
     proc.kill()  # a no-op once the process has been reaped
     proc.wait()
     return proc.returncode == -signal.SIGKILL
+
+
+EUROC_KEY = "EuRoC/cam0/FX_01_fixture"
+UZH_KEY = "UZH-FPV/cam0/fixture_forward_1_snapdragon_with_gt"
+BLANK = (6.0, 6.8)
+
+
+def make_real_store(root: Path, fmt: str, **kw) -> str:
+    """`vo-data synth --format FMT` into root/raw, then `vo-data convert` into root/s.zarr."""
+    from vo_data.stages.convert_real import convert_real
+    from vo_data.synth.datasets import DatasetSynthConfig, write_dataset_synth
+
+    write_dataset_synth(root / "raw", DatasetSynthConfig(fmt, **kw), progress=False)
+    url = str(root / "s.zarr")
+    assert not convert_real(root / "raw", url, show_progress=False).failures
+    return url
+
+
+@pytest.fixture(scope="session")
+def euroc(tmp_path_factory) -> str:
+    """10 s EuRoC fixture at EuRoC's noise figures: 1.5 s at rest, a textureless pass at 6-6.8 s."""
+    return make_real_store(tmp_path_factory.mktemp("vio_euroc"), "euroc", duration_s=10.0, rest_s=1.5,
+                           blank_s=BLANK)
+
+
+@pytest.fixture(scope="session")
+def uzh(tmp_path_factory) -> str:
+    """3 s UZH-FPV fixture moving from the first image (camera clock offset -16.7 ms)."""
+    return make_real_store(tmp_path_factory.mktemp("vio_uzh"), "uzhfpv", duration_s=3.0)
+
+
+@pytest.fixture(scope="session")
+def rl_runs(tmp_path_factory) -> dict:
+    """A tiny `vo-rl train` run (64 PPO transitions on two 16-frame 64 px fixture trajectories,
+    seeded) as ``runs/rl_seed0``, and a copy of it as ``runs/rl_seed1`` (a second seed's
+    directory for the row grouping; same weights, so its figures must equal seed 0's)."""
+    import torch
+    import yaml
+
+    from vo_rl.encoder.model import ImageEncoder, save_encoder
+    from vo_rl.rl.train import load_train_config, train
+
+    root = tmp_path_factory.mktemp("vio_rl")
+    store = make_fixture_store(root / "s", trajectories=2, frames=16, size=64)
+    torch.manual_seed(0)
+    save_encoder(ImageEncoder(), root / "encoder")
+    cfg = {"train": {"total_steps": 64, "n_envs": 1, "vec_env": "dummy", "device": "cpu",
+                     "checkpoint_every": 64, "encoder": str(root / "encoder"),
+                     "splits": {"train": ["*/P000"], "test": ["*/P001"]},
+                     "ppo": {"n_steps": 32, "batch_size": 16, "n_epochs": 4, "net_pi": [16], "net_vf": [16]}}}
+    (root / "train.yaml").write_text(yaml.safe_dump(cfg))
+    run = root / "runs" / "rl_seed0"
+    train([store], load_train_config(root / "train.yaml"), run, progress=False)
+    shutil.copytree(run, root / "runs" / "rl_seed1")
+    return {"store": store, "run": str(run), "run1": str(root / "runs" / "rl_seed1"), "root": root}

@@ -298,11 +298,15 @@ def vio(
                                 "EuRoC, TUM-VI or UZH-FPV)."),
     trajectory: str = typer.Option(..., "--trajectory", help="Sequence key, e.g. EuRoC/cam0/MH_01_easy."),
     policy: list[str] = typer.Option(["static:dataset"], "--policy", help="Frontend method (repeat): "
-                                     "static:dataset (the sequence's OpenVINS preset), static:NAME|"
-                                     "FAST,PATCH,RANSAC, or a `vo-rl pso` yaml; LABEL=SPEC names it."),
+                                     "runs/NAME (a `vo-rl train` run: its policy picks the parameters "
+                                     "every --updates-per-step images), static:dataset (the sequence's "
+                                     "OpenVINS preset), static:NAME|FAST,PATCH,RANSAC, or a `vo-rl pso` "
+                                     "yaml; LABEL=SPEC names it."),
     runs: int = typer.Option(1, "--runs", min=1, help="Runs per method (the paper: 10)."),
     init: str = typer.Option("rest", "--init", help="rest (static start: gravity attitude, gyro bias) "
                              "or gt (pose and velocity from ground truth at the first keyframe)."),
+    updates_per_step: int = typer.Option(4, "--updates-per-step", min=1, help="Frontend updates per RL "
+                                         "decision (the paper, on real data: 4)."),
     keyframe_hz: float = typer.Option(10.0, "--keyframe-hz", help="Keyframe rate (states of the smoother)."),
     lag_s: float = typer.Option(2.0, "--lag-s", help="Fixed-lag smoother window, seconds."),
     frames: int = typer.Option(None, "--frames", min=2, help="Only the first N images (default: all)."),
@@ -318,19 +322,22 @@ def vio(
     from vo_rl.vio.run import run_vio
 
     cfg = VioConfig(init=init, keyframe_hz=keyframe_hz, lag_s=lag_s)
-    rep = run_vio(store, trajectory, list(policy), runs, cfg, out, frames, progress=not quiet)
+    rep = run_vio(store, trajectory, list(policy), runs, cfg, out, frames, progress=not quiet,
+                  updates_per_step=updates_per_step)
     t = Table(title=f"{trajectory}: {rep['frames']} frames, {runs} run(s)")
     for c in ("method", "ATE mean [m]", "ATE median [m]", "frontend [ms]", "model [ms]", "N_fts<8",
-              "N_fts<20", "VIO step [ms]"):
+              "N_fts<20", "VIO step [ms]", "policy [ms/decision]", "param sets"):
         t.add_column(c)
     for label, m in rep["methods"].items():
         s = m["summary"]
         t.add_row(label, f"{s['ate_m']['mean']:.4f}", f"{s['ate_m']['median']:.4f}",
                   f"{s['frontend_ms']['mean']:.2f}", f"{s['frontend_model_ms']['mean']:.3f}",
                   f"{s['frac_nfts_below_8']['mean']:.3f}", f"{s['frac_nfts_below_20']['mean']:.3f}",
-                  f"{s['vio_step_ms']['mean']:.1f}")
+                  f"{s['vio_step_ms']['mean']:.1f}",
+                  f"{s['decision_ms']['mean']:.2f}" if m["kind"] == "rl" else "-",
+                  str(m["runs"][0]["distinct_params"]))
     Console().print(t)
-    print(f"{out}: vio.json, " + ", ".join(f"{k}.tum, {k}.png" for k in rep["methods"]))
+    print(f"{out}: vio.json, " + ", ".join(f"{k}.tum, {k}.png, {k}.params.csv" for k in rep["methods"]))
 
 
 @app.command("evaluate-vio")
@@ -340,6 +347,8 @@ def evaluate_vio(
                                          "every camera + IMU sequence of STORE."),
     policy: list[str] = typer.Option(["static:dataset"], "--policy", help="Frontend method (repeat), as "
                                      "for `vo-rl vio`."),
+    updates_per_step: int = typer.Option(4, "--updates-per-step", min=1, help="Frontend updates per RL "
+                                         "decision (the paper, on real data: 4)."),
     runs: int = typer.Option(10, "--runs", min=1, help="Runs per method and sequence (the paper: 10)."),
     init: str = typer.Option("rest", "--init", help="rest or gt (as for `vo-rl vio`)."),
     frames: int = typer.Option(None, "--frames", min=2, help="Only the first N images of each sequence."),
@@ -353,7 +362,7 @@ def evaluate_vio(
     from vo_rl.vio.run import evaluate_vio as run
 
     res = run(store, list(trajectory or []), list(policy), runs, VioConfig(init=init), out, frames,
-              progress=not quiet)
+              progress=not quiet, updates_per_step=updates_per_step)
     from pathlib import Path
 
     print(Path(res["table_md"]).read_text(), end="")

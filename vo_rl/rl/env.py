@@ -144,6 +144,50 @@ def _tracked_count(result: Any) -> int:
     return int(result.n_tracked)
 
 
+class ObservationBuilder:
+    """The actor's observation ``obs`` and the state it carries from one decision step to the next.
+
+    The one place that lays out ``obs`` (module docstring: embedding, the two feature counts /
+    ``num_pts``, the previous step's parameters as bin-centre actions, the two flags).
+    :class:`FrontendEnv` uses it in training and evaluation, and a deployment that runs the
+    frontend itself (the VIO, :mod:`vo_rl.vio.policy`) uses the same object, so both build the
+    observation with the same features and the same normalisation.
+
+    Args:
+        num_pts: the normaliser of the feature counts (the training env's ``frontend.num_pts``).
+    """
+
+    def __init__(self, num_pts: int) -> None:
+        self.num_pts = int(num_pts)
+        self.counts = np.zeros(N_COUNTS, np.float32)
+        self.last_action = np.zeros(N_PARAMS, np.float32)
+        self.first = True
+
+    def reset(self) -> None:
+        """After a reset: no previous step (counts and parameters 0, first-step flag 1)."""
+        self.counts[:] = 0.0
+        self.last_action[:] = 0.0
+        self.first = True
+
+    def build(self, embedding: np.ndarray, new_sequence: bool) -> np.ndarray:
+        """(OBS_DIM,) float32 for the frame about to be processed (its embedding and flag)."""
+        obs = np.empty(OBS_DIM, np.float32)
+        obs[SLICE_EMBED] = embedding
+        obs[SLICE_COUNTS] = self.counts
+        obs[SLICE_PARAMS] = self.last_action
+        obs[INDEX_NEW_SEQUENCE] = float(new_sequence)
+        obs[INDEX_FIRST_STEP] = float(self.first)
+        return obs
+
+    def end_step(self, last_result: Any, params: Any) -> None:
+        """A decision step ended: ``last_result`` is its final frontend update, ``params`` what
+        it applied."""
+        self.counts[1] = self.counts[0]
+        self.counts[0] = _tracked_count(last_result) / float(self.num_pts)
+        self.last_action[:] = action_params.action_from_params(params)
+        self.first = False
+
+
 class FrontendEnv(gym.Env):
     """Adaptive-frontend MDP over a split (see the module docstring for its semantics).
 
@@ -176,9 +220,7 @@ class FrontendEnv(gym.Env):
         self._frontend = None
         self._frontend_key: tuple | None = None
         self._frame: LoaderFrame | None = None   # observed, not yet processed
-        self._counts = np.zeros(N_COUNTS, np.float32)
-        self._last_action = np.zeros(N_PARAMS, np.float32)
-        self._first = True
+        self._observation = ObservationBuilder(cfg.frontend.num_pts)
         self._steps = 0
         self.live_embeddings = 0   # frames embedded live (no cache), for tests and logs
 
@@ -210,12 +252,7 @@ class FrontendEnv(gym.Env):
         self._frontend.reset()
 
     def _obs(self, frame: LoaderFrame) -> dict[str, np.ndarray]:
-        obs = np.empty(OBS_DIM, np.float32)
-        obs[SLICE_EMBED] = self._embedding(frame)
-        obs[SLICE_COUNTS] = self._counts
-        obs[SLICE_PARAMS] = self._last_action
-        obs[INDEX_NEW_SEQUENCE] = float(frame.new_sequence)
-        obs[INDEX_FIRST_STEP] = float(self._first)
+        obs = self._observation.build(self._embedding(frame), frame.new_sequence)
         return {"obs": obs, "priv": fourier_features(frame.split_index, self.cfg.fourier_bands)}
 
     # -- gym API ---------------------------------------------------------------------------------
@@ -227,9 +264,7 @@ class FrontendEnv(gym.Env):
         if self._frame is None:
             self._frame = self._stream.next()
         self._new_frontend(self._frame.ref)
-        self._counts[:] = 0.0
-        self._last_action[:] = 0.0
-        self._first = True
+        self._observation.reset()
         self._steps = 0
         return self._obs(self._frame), self._info(self._frame)
 
@@ -277,10 +312,7 @@ class FrontendEnv(gym.Env):
         if not records:
             step_records = None
         last = frames[-1]
-        self._counts[1] = self._counts[0]
-        self._counts[0] = _tracked_count(results[-1]) / float(self.cfg.frontend.num_pts)
-        self._last_action[:] = action_params.action_from_params(params)
-        self._first = False
+        self._observation.end_step(results[-1], params)
         self._steps += 1
         end_of_trajectory = self._stream.frames_left == 0
         truncated = end_of_trajectory or (0 < self.cfg.max_episode_steps <= self._steps)

@@ -23,6 +23,7 @@ from vo_data.lock import check_output_dir, writer_lock
 from vo_rl.baselines import presets
 from vo_rl.evaluation.ate import AteResult, ate
 from vo_rl.vio.estimator import Vio, VioConfig, VioResult
+from vo_rl.vio.policy import UPDATES_PER_STEP
 
 PRESET_DIR = presets.PRESET_DIR  # the packaged configs/frontend/
 #: The OpenVINS frontend preset of each dataset (configs/frontend/<name>.yaml).
@@ -65,7 +66,11 @@ def load_sequence(url: str, key: str) -> Sequence:
 
 @dataclass
 class RunResult:
-    """One run: the VIO's output and the figures."""
+    """One run: the VIO's output and the figures.
+
+    ``params_used`` (frames, 3): the (FAST threshold, patch size px, RANSAC px) applied at each
+    image; ``decision_ms``: the cost of each parameter decision (an RL policy's embedding +
+    actor, once per ``updates_per_step`` images; empty for fixed parameters)."""
 
     vio: VioResult
     ate: AteResult
@@ -75,15 +80,28 @@ class RunResult:
     frac_below_20: float
     vio_step_ms_mean: float
     frames: int
+    params_used: np.ndarray = None
+    decision_ms: np.ndarray = None
+    first_frame: int = 0
+
+    @property
+    def decision_ms_mean(self) -> float:
+        return float(self.decision_ms.mean()) if self.decision_ms is not None and len(self.decision_ms) else 0.0
 
 
-def run_once(seq: Sequence, params, vio_cfg: VioConfig = VioConfig(), frontend_config=None,
+def run_once(seq: Sequence, method, vio_cfg: VioConfig = VioConfig(), frontend_config=None,
              progress: Callable[[int], None] | None = None, frames: int | None = None,
              runtime_cfg=None) -> RunResult:
-    """Frontend with fixed ``params`` (``FrontendParams``) + VIO over the sequence."""
-    from vo_rl.frontend import KLTFrontend, load_frontend_preset
+    """Frontend + VIO over the sequence; ``method`` is fixed ``FrontendParams`` or a
+    :mod:`vo_rl.vio.policy` method (``FixedParams``, ``PolicyInLoop``), asked for the parameters
+    of every image."""
+    from vo_rl.frontend import FrontendParams, KLTFrontend, load_frontend_preset
     from vo_rl.scoring.runtime_model import RuntimeModelConfig, update_runtime_us
+    from vo_rl.vio.policy import FixedParams
 
+    if isinstance(method, FrontendParams):
+        method = FixedParams(method)
+    method.reset()
     if frontend_config is None:
         frontend_config, _ = load_frontend_preset(PRESET_DIR / f"{DATASET_PRESETS[seq.dataset]}.yaml")
     fe = KLTFrontend(frontend_config, seq.camera.K, seq.camera.undistort)
@@ -97,20 +115,24 @@ def run_once(seq: Sequence, params, vio_cfg: VioConfig = VioConfig(), frontend_c
         if first >= n - 1:
             raise UserError(f"{seq.key}: ground truth starts after the last image used; expected --init rest")
     chunk = seq.images.chunks[0]
-    # one untimed update on a throwaway frontend first: the measured runtime excludes numba's
-    # compilation / cache loading of the first call in a process
-    KLTFrontend(frontend_config, seq.camera.K, seq.camera.undistort).update(
-        vstore.read_frames(seq.images, first, first + 1)[0], params)
-    total_s, tracked, counters = [], [], []
+    # one untimed update on a throwaway frontend (and one untimed policy call) first: the measured
+    # runtimes exclude numba's compilation / cache loading and torch's first call in a process
+    img0 = vstore.read_frames(seq.images, first, first + 1)[0]
+    KLTFrontend(frontend_config, seq.camera.K, seq.camera.undistort).update(img0, FrontendParams())
+    method.warm_up(img0)
+    total_s, tracked, counters, used = [], [], [], []
     for start in range(first - first % chunk, n, chunk):
         block = vstore.read_frames(seq.images, start, min(start + chunk, n))
         for j, img in enumerate(block):
             if start + j < first:
                 continue
+            params = method.params(img)
             r = fe.update(img, params)
+            method.updated(r)
             total_s.append(r.timings_s["total"])
             tracked.append(r.n_tracked if not r.detected_on_current else r.n_features)
             counters.append((r.n_klt, params.patch_size, r.n_ransac, r.N_ransac))
+            used.append((params.fast_threshold, params.patch_size, params.ransac_px))
             if len(total_s) == 2:  # the first pair of images: is the start static?
                 flow = np.linalg.norm(r.pts - r.prev_pts, axis=1)
                 vio.check_static(float(np.median(flow)) if len(flow) else 0.0)
@@ -127,36 +149,63 @@ def run_once(seq: Sequence, params, vio_cfg: VioConfig = VioConfig(), frontend_c
     tr = np.asarray(tracked)
     return RunResult(res, a, float(np.mean(total_s)) * 1e3, float(model_us.mean()) * 1e-3,
                      float((tr < 8).mean()), float((tr < 20).mean()),
-                     float(res.step_s.mean()) * 1e3, n)
+                     float(res.step_s.mean()) * 1e3, n, np.asarray(used, np.float64),
+                     np.asarray(method.decision_s, np.float64) * 1e3, first)
 
 
 # ----------------------------------------------------------------------------- `vo-rl vio`
-def resolve_params(spec: str, dataset: str):
-    """(label, FrontendParams) of a ``--policy``: ``static:dataset`` (the sequence's OpenVINS
-    preset), any ``static:NAME`` / PSO yaml that ``vo-rl evaluate`` accepts.
+@dataclass(frozen=True)
+class VioMethod:
+    """One ``--policy`` of the VIO: ``name`` its table row (RL runs ``NAME_seed<N>`` share one),
+    ``run`` its unique label (file names), ``spec`` what ``vo-rl evaluate`` resolved."""
 
-    Raises:
-        UserError: an RL run directory (the policy is not yet run inside the VIO loop).
-    """
-    from vo_rl.evaluation.evaluate import parse_method
+    name: str
+    run: str
+    spec: object
 
-    if spec in ("static:dataset", "dataset"):
-        spec = f"{DATASET_PRESETS[dataset]}=static:{DATASET_PRESETS[dataset]}"
-    m = parse_method(spec)
-    if m.kind == "rl":
-        raise UserError(f"--policy {spec}: RL policies are not run inside the VIO yet; expected "
-                        "static:NAME (e.g. static:dataset) or a `vo-rl pso` yaml")
-    return m.run, m.params
+    def make(self, updates_per_step: int):
+        """A fresh :mod:`vo_rl.vio.policy` method (loads an RL run's model and encoder)."""
+        from vo_rl.vio.policy import FixedParams, PolicyInLoop
+
+        if self.spec.kind == "rl":
+            return PolicyInLoop(self.spec.run_dir, updates_per_step)
+        return FixedParams(self.spec.params)
 
 
-def summarise(runs: list[RunResult]) -> dict:
-    """Mean and median over runs of each figure (the paper's Table V columns)."""
-    cols = {"ate_m": [r.ate.rmse_m for r in runs], "frontend_ms": [r.frontend_ms_mean for r in runs],
-            "frontend_model_ms": [r.frontend_model_ms_mean for r in runs],
-            "frac_nfts_below_8": [r.frac_below_8 for r in runs],
-            "frac_nfts_below_20": [r.frac_below_20 for r in runs],
-            "vio_step_ms": [r.vio_step_ms_mean for r in runs]}
-    return {k: {"mean": float(np.mean(v)), "median": float(np.median(v))} for k, v in cols.items()}
+def resolve_methods(specs: list[str], dataset: str) -> list[VioMethod]:
+    """The ``--policy`` arguments as ``vo-rl evaluate`` reads them (:func:`vo_rl.evaluation.evaluate.
+    resolve_methods`: ``runs/NAME``, a PSO yaml, ``static:NAME``; ``LABEL=SPEC``; run labels
+    unique), plus ``static:dataset``: the sequence's OpenVINS preset."""
+    from vo_rl.evaluation import evaluate
+
+    mapped = []
+    for spec in specs:
+        label, body = evaluate._label(spec)
+        if body in ("static:dataset", "dataset"):
+            body = f"static:{DATASET_PRESETS[dataset]}"
+            spec = f"{label}={body}" if label else f"{DATASET_PRESETS[dataset]}={body}"
+        mapped.append(spec)
+    return [VioMethod(m.name, m.run, m) for m in evaluate.resolve_methods(mapped)]
+
+
+def run_figures(r: RunResult) -> dict:
+    """The figures of one run as ``vio.json`` lists them."""
+    return {"ate_m": r.ate.rmse_m, "frontend_ms": r.frontend_ms_mean, "frontend_model_ms": r.frontend_model_ms_mean,
+            "frac_nfts_below_8": r.frac_below_8, "frac_nfts_below_20": r.frac_below_20,
+            "vio_step_ms": r.vio_step_ms_mean, "decision_ms": r.decision_ms_mean,
+            "decisions": int(len(r.decision_ms)),
+            "distinct_params": int(len(np.unique(r.params_used, axis=0))),
+            "keyframes": int(len(r.vio.stamp_ns)), "ate_poses": int(len(r.ate.i_est))}
+
+
+SUMMARY_KEYS = ("ate_m", "frontend_ms", "frontend_model_ms", "frac_nfts_below_8", "frac_nfts_below_20",
+                "vio_step_ms", "decision_ms")
+
+
+def summarise(runs: list[dict]) -> dict:
+    """Mean and median over runs (:func:`run_figures` dicts) of each figure (Table V's columns)."""
+    return {k: {"mean": float(np.mean([r[k] for r in runs])), "median": float(np.median([r[k] for r in runs]))}
+            for k in SUMMARY_KEYS}
 
 
 def plot_trajectory(path: Path, seq: Sequence, run: RunResult, title: str) -> Path:
@@ -187,45 +236,60 @@ def plot_trajectory(path: Path, seq: Sequence, run: RunResult, title: str) -> Pa
 
 
 def run_vio(url: str, key: str, policies: list[str], runs: int, vio_cfg: VioConfig, out: str | Path,
-            frames: int | None = None, progress: bool = True) -> dict:
-    """``vo-rl vio``: every method ``runs`` times; writes per method the first run's TUM trajectory
-    (``<label>.tum``) and plot (``<label>.png``), and ``vio.json`` with every run and the summary."""
+            frames: int | None = None, progress: bool = True,
+            updates_per_step: int = UPDATES_PER_STEP) -> dict:
+    """``vo-rl vio``: every method ``runs`` times; writes per method (run label) the first run's
+    TUM trajectory (``<label>.tum``), plot (``<label>.png``) and the parameters it applied at
+    each image (``<label>.params.csv``), and ``vio.json`` with every run and the summary.
+    ``updates_per_step``: images per RL decision (the paper: 4)."""
     if runs < 1:
         raise UserError(f"--runs {runs}: expected at least 1")
+    if updates_per_step < 1:
+        raise UserError(f"--updates-per-step {updates_per_step}: expected at least 1")
     check_output_dir(out, "--out")  # before any compute
     with writer_lock(out, "results directory"):  # one writer per output folder
-        return _run_vio(url, key, policies, runs, vio_cfg, Path(out), frames, progress)
+        return _run_vio(url, key, policies, runs, vio_cfg, Path(out), frames, progress, updates_per_step)
+
+
+def write_params_csv(path: Path, seq: Sequence, run: RunResult) -> Path:
+    """``stamp_ns,fast_threshold,patch_size,ransac_px`` of every image of a run."""
+    from vo_data import atomic
+
+    stamps = seq.stamp_ns[run.first_frame:run.first_frame + len(run.params_used)]
+    rows = ["stamp_ns,fast_threshold,patch_size,ransac_px"]
+    rows += [f"{int(t)},{int(f)},{int(ps)},{r!r}" for t, (f, ps, r) in zip(stamps, run.params_used.tolist())]
+    atomic.write_text(path, "\n".join(rows) + "\n")
+    return path
 
 
 def _run_vio(url: str, key: str, policies: list[str], runs: int, vio_cfg: VioConfig, out: Path,
-             frames: int | None, progress: bool) -> dict:
+             frames: int | None, progress: bool, updates_per_step: int) -> dict:
     from vo_data import atomic
     from vo_data.progress import progress_bar
     from vo_rl.evaluation.ate import write_tum
 
     seq = load_sequence(url, key)
-    methods = [resolve_params(p, seq.dataset) for p in policies]
+    methods = resolve_methods(policies, seq.dataset)
     out = Path(out)
     n = len(seq.stamp_ns) if frames is None else min(frames, len(seq.stamp_ns))
     report = {"store": url, "trajectory": key, "dataset": seq.dataset, "frames": n, "runs": runs,
+              "updates_per_step": updates_per_step,
               "vio": {k: getattr(vio_cfg, k) for k in vio_cfg.__dataclass_fields__}, "methods": {}}
     with progress_bar("vio", unit="frames", enabled=progress) as bar:
-        for label, params in methods:
-            task = bar.add_task(label, total=n * runs)
-            results = [run_once(seq, params, vio_cfg, progress=lambda k: bar.advance(task, k), frames=n)
+        for m in methods:
+            method = m.make(updates_per_step)
+            task = bar.add_task(m.run, total=n * runs)
+            results = [run_once(seq, method, vio_cfg, progress=lambda k: bar.advance(task, k), frames=n)
                        for _ in range(runs)]
             first = results[0]
-            write_tum(out / f"{label}.tum", first.vio.stamp_ns, first.vio.T_world_body)
-            plot_trajectory(out / f"{label}.png", seq, first, f"{key} - {label}")
-            report["methods"][label] = {
-                "params": {"fast_threshold": params.fast_threshold, "patch_size": params.patch_size,
-                           "ransac_px": params.ransac_px},
-                "summary": summarise(results), "init": first.vio.notes,
-                "runs": [{"ate_m": r.ate.rmse_m, "frontend_ms": r.frontend_ms_mean,
-                          "frontend_model_ms": r.frontend_model_ms_mean, "frac_nfts_below_8": r.frac_below_8,
-                          "frac_nfts_below_20": r.frac_below_20, "vio_step_ms": r.vio_step_ms_mean,
-                          "keyframes": int(len(r.vio.stamp_ns)), "ate_poses": int(len(r.ate.i_est))}
-                         for r in results]}
+            write_tum(out / f"{m.run}.tum", first.vio.stamp_ns, first.vio.T_world_body)
+            plot_trajectory(out / f"{m.run}.png", seq, first, f"{key} - {m.run}")
+            write_params_csv(out / f"{m.run}.params.csv", seq, first)
+            figures = [run_figures(r) for r in results]
+            report["methods"][m.run] = {"method": m.name, "kind": m.spec.kind, "source": m.spec.source,
+                                        "trained_s": m.spec.trained_s, "params": method.describe(),
+                                        "summary": summarise(figures), "init": first.vio.notes,
+                                        "runs": figures}
     atomic.write_json(out / "vio.json", report, indent=1)
     return report
 
@@ -233,14 +297,34 @@ def _run_vio(url: str, key: str, policies: list[str], runs: int, vio_cfg: VioCon
 # ----------------------------------------------------------------------------- `vo-rl evaluate-vio`
 TABLE_COLUMNS = (("ate_m", "mean", "ATE mean [m]"), ("ate_m", "median", "ATE median [m]"),
                  ("frontend_ms", "mean", "runtime mean [ms]"), ("frontend_ms", "median", "runtime median [ms]"),
-                 ("frac_nfts_below_8", "mean", "N_fts < 8"), ("frac_nfts_below_20", "mean", "N_fts < 20"))
+                 ("frac_nfts_below_8", "mean", "N_fts < 8"), ("frac_nfts_below_20", "mean", "N_fts < 20"),
+                 ("decision_ms", "mean", "policy [ms/decision]"))
+
+
+def table_rows(per_seq: dict[str, dict]) -> list[dict]:
+    """One row per method name: per sequence, the mean / median over every run of every run
+    label of that name (an RL row pools its seeds' runs), then the plain mean over sequences."""
+    keys = list(per_seq)
+    labels = next(iter(per_seq.values()))["methods"]
+    names = list(dict.fromkeys(v["method"] for v in labels.values()))
+    rows = []
+    for name in names:
+        pooled = {k: [r for v in per_seq[k]["methods"].values() if v["method"] == name for r in v["runs"]]
+                  for k in keys}
+        row = {"method": name, "runs per sequence": len(pooled[keys[0]])}
+        for col, stat, head in TABLE_COLUMNS:
+            row[head] = float(np.mean([summarise(pooled[k])[col][stat] for k in keys]))
+        rows.append(row)
+    return rows
 
 
 def evaluate_vio(url: str, keys: list[str] | None, policies: list[str], runs: int, vio_cfg: VioConfig,
-                 out: str | Path, frames: int | None = None, progress: bool = True) -> dict:
+                 out: str | Path, frames: int | None = None, progress: bool = True,
+                 updates_per_step: int = UPDATES_PER_STEP) -> dict:
     """Table V: :func:`run_vio` per sequence (``keys``; default every camera + IMU sequence of the
     store), then each column averaged over the sequences with equal weight (the paper's
-    weighting). Writes ``OUT/<sequence>/...`` (as ``vo-rl vio``), ``table_vio.md``, ``table_vio.csv``."""
+    weighting; :func:`table_rows`). Writes ``OUT/<sequence>/...`` (as ``vo-rl vio``),
+    ``table_vio.md``, ``table_vio.csv``."""
     import csv
     import io
 
@@ -255,21 +339,18 @@ def evaluate_vio(url: str, keys: list[str] | None, policies: list[str], runs: in
                             "TUM-VI or UZH-FPV")
     out = Path(out)
     with writer_lock(out, "results directory"):
-        per_seq = {k: run_vio(url, k, policies, runs, vio_cfg, out / k.replace("/", "_"), frames, progress)
-                   for k in keys}
-    methods = list(next(iter(per_seq.values()))["methods"])
-    rows = []
-    for m in methods:
-        row = {"method": m}
-        for col, stat, head in TABLE_COLUMNS:
-            row[head] = float(np.mean([per_seq[k]["methods"][m]["summary"][col][stat] for k in keys]))
-        rows.append(row)
-    heads = ["method"] + [h for _, _, h in TABLE_COLUMNS]
-    md = [f"Table V: {len(keys)} sequence(s) of {url}, {runs} run(s) each, sequences weighted equally",
-          "", "| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
+        per_seq = {k: run_vio(url, k, policies, runs, vio_cfg, out / k.replace("/", "_"), frames, progress,
+                              updates_per_step) for k in keys}
+    rows = table_rows(per_seq)
+    heads = ["method", "runs per sequence"] + [h for _, _, h in TABLE_COLUMNS]
+    md = [f"Table V: {len(keys)} sequence(s) of {url}, {runs} run(s) per run label, sequences weighted "
+          f"equally; RL: one action per {updates_per_step} frontend updates", "",
+          "| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
     for r in rows:
-        md.append("| " + " | ".join([r["method"]] + [f"{r[h]:.4f}" if "ATE" in h or "N_fts" in h else f"{r[h]:.2f}"
-                                                     for h in heads[1:]]) + " |")
+        cells = [r["method"], str(r["runs per sequence"])]
+        for h in heads[2:]:
+            cells.append(f"{r[h]:.4f}" if "ATE" in h or "N_fts" in h else f"{r[h]:.2f}")
+        md.append("| " + " | ".join(cells) + " |")
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=heads)
     w.writeheader()

@@ -16,31 +16,7 @@ from vo_rl.frontend import load_frontend_preset
 from vo_rl.vio.estimator import VioConfig
 from vo_rl.vio.run import load_sequence, run_once
 
-EUROC_KEY = "EuRoC/cam0/FX_01_fixture"
-UZH_KEY = "UZH-FPV/cam0/fixture_forward_1_snapdragon_with_gt"
-BLANK = (6.0, 6.8)
-
-
-def _store(root, fmt, **kw) -> str:
-    from vo_data.stages.convert_real import convert_real
-    from vo_data.synth.datasets import DatasetSynthConfig, write_dataset_synth
-
-    write_dataset_synth(root / "raw", DatasetSynthConfig(fmt, **kw), progress=False)
-    url = str(root / "s.zarr")
-    assert not convert_real(root / "raw", url, show_progress=False).failures
-    return url
-
-
-@pytest.fixture(scope="module")
-def euroc(tmp_path_factory) -> str:
-    """10 s EuRoC fixture at EuRoC's noise figures: 1.5 s at rest, a textureless pass at 6-6.8 s."""
-    return _store(tmp_path_factory.mktemp("vio_euroc"), "euroc", duration_s=10.0, rest_s=1.5, blank_s=BLANK)
-
-
-@pytest.fixture(scope="module")
-def uzh(tmp_path_factory) -> str:
-    """3 s UZH-FPV fixture moving from the first image (camera clock offset -16.7 ms)."""
-    return _store(tmp_path_factory.mktemp("vio_uzh"), "uzhfpv", duration_s=3.0)
+from conftest import BLANK, EUROC_KEY, UZH_KEY
 
 
 @pytest.fixture(scope="module")
