@@ -303,8 +303,10 @@ def vio(
                                      "OpenVINS preset), static:NAME|FAST,PATCH,RANSAC, or a `vo-rl pso` "
                                      "yaml; LABEL=SPEC names it."),
     runs: int = typer.Option(1, "--runs", min=1, help="Runs per method (the paper: 10)."),
-    init: str = typer.Option("rest", "--init", help="rest (static start: gravity attitude, gyro bias) "
-                             "or gt (pose and velocity from ground truth at the first keyframe)."),
+    init: str = typer.Option("auto", "--init", help="auto (rest when the IMU and the first images are "
+                             "static, else motion), rest (gravity attitude, gyro bias), motion (visual-"
+                             "inertial alignment over the first 1 s window that observes scale), or gt "
+                             "(pose and velocity from ground truth; comparisons only)."),
     updates_per_step: int = typer.Option(4, "--updates-per-step", min=1, help="Frontend updates per RL "
                                          "decision (the paper, on real data: 4)."),
     keyframe_hz: float = typer.Option(10.0, "--keyframe-hz", help="Keyframe rate (states of the smoother)."),
@@ -350,7 +352,7 @@ def evaluate_vio(
     updates_per_step: int = typer.Option(4, "--updates-per-step", min=1, help="Frontend updates per RL "
                                          "decision (the paper, on real data: 4)."),
     runs: int = typer.Option(10, "--runs", min=1, help="Runs per method and sequence (the paper: 10)."),
-    init: str = typer.Option("rest", "--init", help="rest or gt (as for `vo-rl vio`)."),
+    init: str = typer.Option("auto", "--init", help="auto, rest, motion or gt (as for `vo-rl vio`)."),
     frames: int = typer.Option(None, "--frames", min=2, help="Only the first N images of each sequence."),
     out: str = typer.Option("results/vio", "--out", help="Output folder: table_vio.md/csv, one folder "
                             "per sequence (TUM trajectories, plots, vio.json)."),

@@ -9,6 +9,7 @@ fraction of frames with fewer than 8 and 20 tracked features, and the VIO step t
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -274,7 +275,7 @@ def _run_vio(url: str, key: str, policies: list[str], runs: int, vio_cfg: VioCon
     n = len(seq.stamp_ns) if frames is None else min(frames, len(seq.stamp_ns))
     report = {"store": url, "trajectory": key, "dataset": seq.dataset, "frames": n, "runs": runs,
               "updates_per_step": updates_per_step,
-              "vio": {k: getattr(vio_cfg, k) for k in vio_cfg.__dataclass_fields__}, "methods": {}}
+              "vio": dataclasses.asdict(vio_cfg), "methods": {}}
     with progress_bar("vio", unit="frames", enabled=progress) as bar:
         for m in methods:
             method = m.make(updates_per_step)
@@ -288,7 +289,8 @@ def _run_vio(url: str, key: str, policies: list[str], runs: int, vio_cfg: VioCon
             figures = [run_figures(r) for r in results]
             report["methods"][m.run] = {"method": m.name, "kind": m.spec.kind, "source": m.spec.source,
                                         "trained_s": m.spec.trained_s, "params": method.describe(),
-                                        "summary": summarise(figures), "init": first.vio.notes,
+                                        "summary": summarise(figures), "init_mode": first.vio.init,
+                                        "init": first.vio.notes,
                                         "runs": figures}
     atomic.write_json(out / "vio.json", report, indent=1)
     return report
