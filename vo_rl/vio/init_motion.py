@@ -185,6 +185,8 @@ class _Sfm:
         Hlc = np.add.reduceat(rows[:, :, None] * C[:, None, :], self.starts, axis=0)
         HinvHlc = np.linalg.inv(Hll) @ Hlc
         S = C.T @ C - np.einsum("lij,lik->jk", Hlc, HinvHlc)
+        if not np.all(np.isfinite(S)):
+            raise NotObservable("the window's structure is degenerate (landmarks without depth)")
         # scipy's eigh of one eigenpair: numpy's full eigh is ~100x slower with two BLAS threads under load
         c = scipy.linalg.eigh(S, subset_by_index=[0, 0])[1][:, 0]
         x = -HinvHlc @ c
@@ -198,7 +200,10 @@ class _Sfm:
 
     def reweight(self, depth: np.ndarray) -> None:
         """Rows weighted f / depth (depths relative to their median: the scale is arbitrary)."""
-        d = np.abs(depth) / np.median(np.abs(depth))
+        med = float(np.median(np.abs(depth)))
+        if not (np.isfinite(med) and med > 0):
+            raise NotObservable("the window's structure is degenerate (no depth)")
+        d = np.abs(depth) / med
         self.weight = np.repeat(self.f / np.maximum(d, 0.05), 2)
 
 
