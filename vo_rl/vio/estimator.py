@@ -81,7 +81,7 @@ class VioConfig:
     motion_max_wait_s: float = 5.0
     motion_prior_tilt_sigma: float = 0.02
     motion_prior_velocity_sigma: float = 0.1
-    motion: MotionInitConfig = MotionInitConfig()
+    motion: MotionInitConfig = field(default_factory=MotionInitConfig)
 
     def __post_init__(self) -> None:
         if self.solver not in SOLVERS:
@@ -224,7 +224,7 @@ class Vio:
 
     def imu_static(self, t_ns: int) -> bool:
         """Whether the IMU looks static over ``rest_window_s`` before the first image."""
-        f, w, da = self._rest_window(t_ns)
+        _, w, da = self._rest_window(t_ns)
         return da <= self.cfg.rest_accel_tol and float(np.abs(w - w.mean(0)).max()) <= self.cfg.rest_gyro_tol
 
     def _rest_state(self, t_ns: int):

@@ -180,7 +180,6 @@ class _Sfm:
         cols = 3 * (self.row_k[moving] - 1)
         for i in range(3):
             C[np.flatnonzero(moving), cols + i] = -rows[moving, i]
-        L = self.obs.n_lm
         Hll = np.add.reduceat(rows[:, :, None] * rows[:, None, :], self.starts, axis=0)
         Hlc = np.add.reduceat(rows[:, :, None] * C[:, None, :], self.starts, axis=0)
         HinvHlc = np.linalg.inv(Hll) @ Hlc

@@ -1,7 +1,8 @@
 """Frontend + VIO over one camera + IMU store sequence, scored against its ground truth.
 
 :func:`run_vio` runs the KLT frontend (the dataset's OpenVINS preset, RANSAC on undistorted points)
-with a method's parameters on every image, feeds its tracks to :class:`vo_rl.vio.estimator.Vio`,
+with a method's parameters on every image (fixed, or an RL run's choice every four images:
+:mod:`vo_rl.vio.policy`), feeds its tracks to :class:`vo_rl.vio.estimator.Vio`,
 and reports per run: ATE (translation RMSE after SE(3) Umeyama alignment over the span where
 ground truth exists), the frontend runtime (measured wall time and the runtime model's), the
 fraction of frames with fewer than 8 and 20 tracked features, and the VIO step time.
@@ -194,9 +195,8 @@ def run_figures(r: RunResult) -> dict:
     return {"ate_m": r.ate.rmse_m, "frontend_ms": r.frontend_ms_mean, "frontend_model_ms": r.frontend_model_ms_mean,
             "frac_nfts_below_8": r.frac_below_8, "frac_nfts_below_20": r.frac_below_20,
             "vio_step_ms": r.vio_step_ms_mean, "decision_ms": r.decision_ms_mean,
-            "decisions": int(len(r.decision_ms)),
-            "distinct_params": int(len(np.unique(r.params_used, axis=0))),
-            "keyframes": int(len(r.vio.stamp_ns)), "ate_poses": int(len(r.ate.i_est))}
+            "decisions": len(r.decision_ms), "distinct_params": len(np.unique(r.params_used, axis=0)),
+            "keyframes": len(r.vio.stamp_ns), "ate_poses": len(r.ate.i_est)}
 
 
 SUMMARY_KEYS = ("ate_m", "frontend_ms", "frontend_model_ms", "frac_nfts_below_8", "frac_nfts_below_20",
@@ -258,7 +258,7 @@ def write_params_csv(path: Path, seq: Sequence, run: RunResult) -> Path:
 
     stamps = seq.stamp_ns[run.first_frame:run.first_frame + len(run.params_used)]
     rows = ["stamp_ns,fast_threshold,patch_size,ransac_px"]
-    rows += [f"{int(t)},{int(f)},{int(ps)},{r!r}" for t, (f, ps, r) in zip(stamps, run.params_used.tolist())]
+    rows += [f"{t},{int(f)},{int(ps)},{r!r}" for t, (f, ps, r) in zip(stamps.tolist(), run.params_used.tolist())]
     atomic.write_text(path, "\n".join(rows) + "\n")
     return path
 
@@ -345,8 +345,8 @@ def evaluate_vio(url: str, keys: list[str] | None, policies: list[str], runs: in
                               updates_per_step) for k in keys}
     rows = table_rows(per_seq)
     heads = ["method", "runs per sequence"] + [h for _, _, h in TABLE_COLUMNS]
-    md = [f"Table V: {len(keys)} sequence(s) of {url}, {runs} run(s) per run label, sequences weighted "
-          f"equally; RL: one action per {updates_per_step} frontend updates", "",
+    md = [(f"Table V: {len(keys)} sequence(s) of {url}, {runs} run(s) per run label, sequences weighted "
+           f"equally; RL: one action per {updates_per_step} frontend updates"), "",
           "| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
     for r in rows:
         cells = [r["method"], str(r["runs per sequence"])]

@@ -10,13 +10,12 @@ import json
 
 import numpy as np
 import pytest
+from conftest import BLANK, EUROC_KEY, UZH_KEY
 
 from vo_data.errors import UserError
 from vo_rl.frontend import load_frontend_preset
 from vo_rl.vio.estimator import VioConfig
 from vo_rl.vio.run import load_sequence, run_once
-
-from conftest import BLANK, EUROC_KEY, UZH_KEY
 
 
 @pytest.fixture(scope="module")

@@ -24,11 +24,12 @@ G = 9.81
 F_PX = 460.0
 
 
-def _synthetic_window(accel_m_s2, v0_world, bias_gyro=np.zeros(3), lever=np.zeros(3), seed=0):
+def _synthetic_window(accel_m_s2, v0_world, bias_gyro=(0.0, 0.0, 0.0), lever=(0.0, 0.0, 0.0), seed=0):
     """An exact window: body at p(t) = v0 t + a t^2 / 2 + 0.1 sin(3t) (a, v0 in the world),
     R(t) = R0 Exp(w t); camera = body (rotation) at ``lever``; 150 landmarks 2-6 m ahead; tracks at
     10 Hz for 1 s with 0.3 px noise; IMU at 200 Hz from the analytic derivatives."""
     rng = np.random.default_rng(seed)
+    bias_gyro, lever = np.asarray(bias_gyro, float), np.asarray(lever, float)
     R0 = Rotation.from_euler("ZYX", [0.3, -1.4, 0.1]).as_matrix()  # camera z roughly horizontal
     w = np.array([0.15, -0.2, 0.1])
     a = np.asarray(accel_m_s2, float)
@@ -53,9 +54,12 @@ def _synthetic_window(accel_m_s2, v0_world, bias_gyro=np.zeros(3), lever=np.zero
         uv.append(xc[ok, :2] / xc[ok, 2:] + rng.normal(0, 0.3 / F_PX, (ok.sum(), 2)))
     T_bc = np.eye(4)
     T_bc[:3, 3] = lever
-    ns = lambda s: np.round(np.asarray(s) * 1e9).astype(np.int64)  # noqa: E731
     truth = {"g_b0": R0.T @ np.array([0, 0, -G]), "v_b0": R0.T @ (v0 + 3 * wiggle)}  # dp/dt at 0
-    return (ns(kf_t), ids, uv, ns(imu_t), gyro, accel, T_bc, F_PX, G), truth
+    return (_ns(kf_t), ids, uv, _ns(imu_t), gyro, accel, T_bc, F_PX, G), truth
+
+
+def _ns(t_s):
+    return np.round(np.asarray(t_s) * 1e9).astype(np.int64)
 
 
 def _angle_deg(a, b):

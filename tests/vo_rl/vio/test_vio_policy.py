@@ -41,7 +41,7 @@ def _bin_centre(params) -> np.ndarray:
     centre (i + 0.5) / n * 2 - 1 of each value's index."""
     i_fast = params.fast_threshold
     i_patch = (params.patch_size - 3) // 2
-    i_ransac = int(round(99 * np.sqrt(params.ransac_px / 3.0)))
+    i_ransac = round(99 * np.sqrt(params.ransac_px / 3.0))
     assert 3 * (i_ransac / 99) ** 2 == pytest.approx(params.ransac_px)
     return np.array([(i + 0.5) / n * 2 - 1 for i, n in ((i_fast, 210), (i_patch, 20), (i_ransac, 100))])
 
@@ -80,8 +80,8 @@ def test_vio_observation_equals_the_training_envs(rl_runs):
             p = params_from_action(actor(torch.from_numpy(obs["obs"][None])).numpy()[0].astype(np.float64))
         env_params.append(p)
         step_updates = []
-        obs, _, _, truncated, info = env.step_params(
-            p, observe=lambda f, upd, rec: (grays.append(f.gray.copy()), step_updates.append(upd.n_tracked)))
+        obs, _, _, truncated, _ = env.step_params(
+            p, observe=lambda f, upd, rec, su=step_updates: (grays.append(f.gray.copy()), su.append(upd.n_tracked)))
         last_tracked.append(step_updates[-1])
     env.close()
     assert env.live_embeddings == len(env_obs) + 1  # + the bootstrap observation
