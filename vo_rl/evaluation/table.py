@@ -16,6 +16,11 @@ Files: ``table.csv`` has exactly :data:`TABLE_COLUMNS` (method means across seed
 ``table_std.csv`` the same columns holding the spread across seeds (empty for one run);
 ``table_runs.csv`` one row per run (``run`` column added); ``table.md`` the paper's layout,
 ``mean / median`` per cell, ``± std`` where a method has several seeds.
+
+Change rows (:func:`change_rows`): per (s, rate) block, each column's change of one method's mean
+against another's (the paper: RL vs PSO) in %, ``100 (a - b) / |b|``: negative means RL is lower,
+so for runtime, EPE and the counts negative is better, for coverage, feature age and reward
+positive is. A count that is 0 for both is a 0 % change; against a baseline of 0 it is undefined.
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from vo_data import atomic
+from vo_data.errors import UserError
 from vo_rl.scoring.summary import summarize
 
 #: Columns of table.csv, in order.
@@ -139,6 +145,44 @@ def best_cells(rows: Sequence[TableRow], among: Sequence[str] | None = None) -> 
     return best
 
 
+@dataclass(frozen=True)
+class ChangeRow:
+    """One (s, rate) block's change of ``method`` against ``baseline``: column -> % (None: undefined)."""
+
+    s: float
+    rate_hz: float
+    method: str
+    baseline: str
+    pct: dict[str, float | None]
+
+    @property
+    def label(self) -> str:
+        return f"{self.method} vs {self.baseline} [%]"
+
+
+def pct_change(value: float | None, baseline: float | None) -> float | None:
+    """``100 (value - baseline) / |baseline|``; 0 when both are 0, None when undefined."""
+    if value is None or baseline is None:
+        return None
+    if baseline == 0:
+        return 0.0 if value == 0 else None
+    return 100.0 * (float(value) - float(baseline)) / abs(float(baseline))
+
+
+def change_rows(rows: Sequence[TableRow], method: str = "RL", baseline: str = "PSO") -> list[ChangeRow]:
+    """The change of ``method`` against ``baseline`` in every (s, rate) block holding both."""
+    by_block: dict[tuple[float, float], dict[str, TableRow]] = {}
+    for r in rows:
+        by_block.setdefault((r.s, r.rate_hz), {})[r.method] = r
+    out = []
+    for (s, rate), block in by_block.items():
+        if method in block and baseline in block:
+            a, b = block[method].mean, block[baseline].mean
+            out.append(ChangeRow(s=s, rate_hz=rate, method=method, baseline=baseline,
+                                 pct={c: pct_change(a[c], b[c]) for c in METRIC_COLUMNS}))
+    return out
+
+
 # --- writers ----------------------------------------------------------------------------------
 
 def _num(v: float | None, column: str) -> str:
@@ -153,15 +197,33 @@ def _key(v: float) -> str:
     return str(int(v)) if float(v).is_integer() else repr(float(v))
 
 
-def csv_text(rows: Sequence[TableRow], which: str = "mean") -> str:
-    """table.csv (``which="mean"``) or table_std.csv (``"std"``) as text."""
+def csv_text(rows: Sequence[TableRow], which: str = "mean", changes: Sequence[ChangeRow] = ()) -> str:
+    """table.csv (``which="mean"``) or table_std.csv (``"std"``) as text; ``changes`` add one row
+    per block after its methods, method ``"RL vs PSO [%]"``, holding the changes in %."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(TABLE_COLUMNS)
-    for r in rows:
-        vals = r.mean if which == "mean" else r.std
-        w.writerow([_key(r.s), _key(r.rate_hz), r.method] + [_num(vals.get(c), c) for c in METRIC_COLUMNS])
+    for item in _interleave(rows, changes):
+        if isinstance(item, ChangeRow):
+            w.writerow([_key(item.s), _key(item.rate_hz), item.label]
+                       + ["" if item.pct[c] is None else repr(item.pct[c]) for c in METRIC_COLUMNS])
+            continue
+        vals = item.mean if which == "mean" else item.std
+        w.writerow([_key(item.s), _key(item.rate_hz), item.method]
+                   + [_num(vals.get(c), c) for c in METRIC_COLUMNS])
     return buf.getvalue()
+
+
+def _interleave(rows: Sequence[TableRow], changes: Sequence[ChangeRow]) -> list[Any]:
+    """Rows in order, each block's change row after the block's last row."""
+    pending = {(c.s, c.rate_hz): c for c in changes}
+    out: list[Any] = []
+    for i, r in enumerate(rows):
+        out.append(r)
+        last = i + 1 == len(rows) or (rows[i + 1].s, rows[i + 1].rate_hz) != (r.s, r.rate_hz)
+        if last and (r.s, r.rate_hz) in pending:
+            out.append(pending.pop((r.s, r.rate_hz)))
+    return out
 
 
 def runs_csv_text(runs: Sequence[RunSummary]) -> str:
@@ -173,6 +235,27 @@ def runs_csv_text(runs: Sequence[RunSummary]) -> str:
         w.writerow([_key(r.s), _key(r.rate_hz), r.method, r.run, r.n_frames]
                    + [_num(r.values[c], c) for c in METRIC_COLUMNS])
     return buf.getvalue()
+
+
+def read_runs_csv(path: str | Path) -> list[RunSummary]:
+    """The runs of a table_runs.csv (as :func:`runs_csv_text` writes it; values round-trip exactly).
+
+    Raises:
+        UserError: a missing file, or a header without the table's columns.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: no such file; expected table_runs.csv written by `vo-rl evaluate`")
+    with open(path, newline="") as fh:
+        reader = csv.DictReader(fh)
+        want = TABLE_COLUMNS[:3] + ("run", "n_frames") + METRIC_COLUMNS
+        missing = [c for c in want if c not in (reader.fieldnames or ())]
+        if missing:
+            raise UserError(f"{path}: columns {missing} missing; expected the header {list(want)}")
+        return [RunSummary(s=float(r["s"]), rate_hz=float(r["rate_hz"]), method=r["method"], run=r["run"],
+                           n_frames=int(r["n_frames"]),
+                           values={c: float(r[c]) if r[c] != "" else None for c in METRIC_COLUMNS})
+                for r in reader]
 
 
 def _fmt(v: float | None, column: str) -> str:
@@ -200,13 +283,25 @@ _MD_GROUPS = (("Runtime [ms] ↓", ("runtime_ms_mean", "runtime_ms_median")),
               ("Over budget frames ↓", ("over_budget_frames",)), ("Reward ↑", ("reward_mean",)))
 
 
+def _pct(v: float | None) -> str:
+    return "–" if v is None else f"{v:+.1f} %"
+
+
 def markdown_text(rows: Sequence[TableRow], best: set[tuple[int, str]] | None = None,
-                  note: str = "") -> str:
-    """table.md as text: the paper's layout, best-of-row values in bold."""
+                  note: str = "", changes: Sequence[ChangeRow] = ()) -> str:
+    """table.md as text: the paper's layout, best-of-row values in bold, ``changes`` as an italic
+    row after each block's methods."""
     best = best_cells(rows) if best is None else best
     head = ["s", "Rate", "Method", "Seeds"] + [g for g, _ in _MD_GROUPS]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * 3 + ["---:"] * (len(head) - 3)) + "|"]
-    for i, r in enumerate(rows):
+    index = {id(r): i for i, r in enumerate(rows)}
+    for item in _interleave(rows, changes):
+        if isinstance(item, ChangeRow):
+            cells = [_key(item.s), f"{_key(item.rate_hz)} Hz", f"*{item.label}*", ""]
+            cells += [" / ".join(_pct(item.pct[c]) for c in cols) for _, cols in _MD_GROUPS]
+            lines.append("| " + " | ".join(cells) + " |")
+            continue
+        i, r = index[id(item)], item
         cells = [_key(r.s), f"{_key(r.rate_hz)} Hz", r.method, str(r.n_runs)]
         for _, cols in _MD_GROUPS:
             cells.append(" / ".join(_cell(r, c, (i, c) in best) for c in cols))

@@ -114,3 +114,96 @@ def test_blocks_sorted_by_s_then_rate():
     rows = aggregate(runs)
     assert [(r.s, r.rate_hz) for r in rows] == [(1, 10), (1, 20), (1, 40), (3, 10), (3, 20), (3, 40)]
     assert not any(math.isnan(x) for r in rows for x in r.mean.values())
+
+
+# ----------------------------------------------------------------------------- RL vs PSO change rows
+#: The paper's Table IV, s = 3, 20 Hz (PSO, RL), and the changes its text quotes.
+PAPER_S3_20HZ = {"PSO": {"runtime_ms_mean": 2.707, "epe_px_mean": 1.022, "n_fts_lt20": 65.0,
+                         "over_budget_frames": 1399.0},
+                 "RL": {"runtime_ms_mean": 2.265, "epe_px_mean": 1.027, "n_fts_lt20": 17.0,
+                        "over_budget_frames": 947.0}}
+PAPER_QUOTED = {"runtime_ms_mean": -16.3, "epe_px_mean": +0.5, "n_fts_lt20": -73.8,
+                "over_budget_frames": -32.3}
+
+
+def _runs(values_by_run):
+    from vo_rl.evaluation.table import RunSummary
+
+    out = []
+    for (s, rate, method, run), vals in values_by_run.items():
+        v = {c: 1.0 for c in METRIC_COLUMNS}
+        v.update(vals)
+        out.append(RunSummary(s=s, rate_hz=rate, method=method, run=run, n_frames=10, values=v))
+    return out
+
+
+def test_change_rows_reproduce_the_papers_quoted_changes():
+    from vo_rl.evaluation.table import change_rows
+
+    rows = aggregate(_runs({(3, 20, m, m): v for m, v in PAPER_S3_20HZ.items()}))
+    (ch,) = change_rows(rows, "RL", "PSO")
+    for col, quoted in PAPER_QUOTED.items():
+        assert round(ch.pct[col], 1) == quoted, col
+
+
+def test_change_rows_against_numpy_over_seeds_blocks_and_zero_baselines(tmp_path):
+    from vo_rl.evaluation.table import change_rows, csv_text, pct_change
+
+    rng = np.random.default_rng(3)
+    vals = {}
+    for s in (1, 3):
+        for rate in (10, 20):
+            for seed in range(3):
+                vals[(s, rate, "RL", f"rl_seed{seed}")] = {c: float(rng.uniform(-2, 5)) for c in METRIC_COLUMNS}
+            vals[(s, rate, "PSO", "pso")] = {c: float(rng.uniform(0.5, 5)) for c in METRIC_COLUMNS}
+            vals[(s, rate, "openvins", "openvins")] = {c: 9.0 for c in METRIC_COLUMNS}
+    vals[(1, 10, "PSO", "pso")].update(n_fts_lt8=0.0, over_budget_frames=0.0)
+    for seed in range(3):
+        vals[(1, 10, "RL", f"rl_seed{seed}")].update(n_fts_lt8=0.0, over_budget_frames=float(seed))
+    vals[(1, 10, "PSO", "pso")]["reward_mean"] = -2.0   # a negative baseline: sign = direction of RL - PSO
+    rows = aggregate(_runs(vals))
+    changes = change_rows(rows, "RL", "PSO")
+    assert [(c.s, c.rate_hz) for c in changes] == [(1, 10), (1, 20), (3, 10), (3, 20)]
+    for ch in changes:
+        for col in METRIC_COLUMNS:
+            rl = np.mean([vals[(ch.s, ch.rate_hz, "RL", f"rl_seed{k}")][col] for k in range(3)])
+            pso = vals[(ch.s, ch.rate_hz, "PSO", "pso")][col]
+            if pso == 0:
+                expect = 0.0 if rl == 0 else None
+                assert ch.pct[col] == expect, col
+            else:
+                assert ch.pct[col] == pytest.approx((rl - pso) / abs(pso) * 100, rel=1e-12)
+    first = changes[0].pct
+    assert first["n_fts_lt8"] == 0.0 and first["over_budget_frames"] is None
+    assert pct_change(-1.0, -2.0) == pytest.approx(50.0)   # RL's reward is higher: positive
+    # CSV: one change row per block right after the block's methods, empty where undefined.
+    lines = list(csv.reader(csv_text(rows, "mean", changes).splitlines()))
+    assert lines[0] == list(TABLE_COLUMNS)
+    methods = [r[2] for r in lines[1:]]
+    assert methods == ["RL", "PSO", "openvins", "RL vs PSO [%]"] * 4
+    row = dict(zip(TABLE_COLUMNS, lines[4]))
+    assert row["over_budget_frames"] == "" and float(row["n_fts_lt8"]) == 0.0
+    assert float(row["runtime_ms_mean"]) == pytest.approx(first["runtime_ms_mean"], rel=1e-15)
+    md = markdown_text(rows, changes=changes)
+    assert md.count("*RL vs PSO [%]*") == 4 and f"{first['runtime_ms_mean']:+.1f} %" in md
+
+
+def test_no_change_row_without_both_methods():
+    from vo_rl.evaluation.table import change_rows
+
+    rows = aggregate(_runs({(1, 10, "RL", "a"): {}, (1, 20, "PSO", "b"): {}}))
+    assert change_rows(rows, "RL", "PSO") == []
+
+
+def test_runs_csv_round_trips_exactly(tmp_path):
+    from vo_data.errors import UserError
+    from vo_rl.evaluation.table import read_runs_csv
+
+    rng = np.random.default_rng(1)
+    runs = [summarize_run(fake_records(rng, 30), s=s, rate_hz=20, method="RL", run=f"r{s}") for s in (1, 3)]
+    paths = write_tables(tmp_path, runs, aggregate(runs))
+    back = read_runs_csv(paths["table_runs.csv"])
+    assert back == runs
+    (tmp_path / "bad.csv").write_text("s,rate_hz\n1,2\n")
+    with pytest.raises(UserError, match="bad.csv: columns"):
+        read_runs_csv(tmp_path / "bad.csv")
