@@ -24,6 +24,8 @@ from vo_data import atomic
 from vo_rl.evaluation.table import DIRECTION, METRIC_COLUMNS
 
 REGIME_COLOURS = {"nominal": "#ffffff", "blur": "#cfe3f7", "blur_noise": "#f7d9c4"}
+#: Line colours of the regimes (curves drawn per regime) and of "all regimes".
+REGIME_LINE_COLOURS = {"all": "#222222", "nominal": "#2ca02c", "blur": "#1f77b4", "blur_noise": "#d62728"}
 PARAM_PANELS = (("fast_threshold", "FAST threshold"), ("patch_size", "KLT patch [px]"),
                 ("ransac_px", "RANSAC ρ [px]"))
 
