@@ -4,7 +4,9 @@ Hard training environments and unseen hard test environments (``vo-data synth --
 ``Data_hard``), 10/20/40 Hz, three regime streams; encoder pretraining; PPO at s = 1 and s = 3 with
 three seeds each; PSO at s = 1 and s = 3 on the training split; ``vo-rl headroom`` on the training
 split (the grid PSO is compared with, same schedule seed as PSO) and on the test split; ``vo-rl
-evaluate`` of RL, PSO and OpenVINS defaults on the test split. Every step is one ``vo-data`` /
+evaluate`` of RL, PSO and OpenVINS defaults on the test split; ``vo-rl probe`` (a linear probe of the
+frozen embeddings) and ``vo-rl report`` (Table IV with the RL vs PSO change in %, learning curves,
+parameters per regime, the final policies and a README in ``results_dir``). Every step is one ``vo-data`` /
 ``vo-rl`` invocation and resumable (a finished step does no work when rerun; PPO runs take
 ``--resume``), so an interrupted run continues where it stopped.
 
@@ -51,6 +53,10 @@ def settings(tiny: bool = False, config: str = CONFIG, overrides: Sequence[str] 
             raise SystemExit(f"experiment: --set {item}: expected KEY=VALUE with KEY one of {sorted(p)}")
         p[key] = yaml.safe_load(value)
     p["config"] = config
+    # What the report names as the experiment's command: the settings that shape the results.
+    p["command"] = shlex.join(["python", "pipelines/experiment.py", *(["--tiny"] if tiny else []),
+                               *(["--config", config] if config != CONFIG else []),
+                               *[a for item in overrides for a in ("--set", item)]])
     return p
 
 
@@ -134,6 +140,16 @@ def steps(p: dict) -> list[tuple[str, list[str]]]:
                  "--rates", *map(str, rates), "--s", *map(lambda v: f"{v:g}", s_values), "--config", cfg,
                  "--out", f"{results}/evaluation", "--workers", workers, "--bold-among", "RL", "PSO",
                  "--quiet"]))
+    out.append(("Linear probe of the frozen embeddings: regime accuracy on the unseen test split",
+                ["vo-rl", "probe", *data, "--encoder", enc, "--config", cfg, "--section",
+                 sections[s_values[0]], "--out", results]))
+    runs = [a for s in s_values for rs in p["rl_seeds"] for a in ("--run", rl_run(p, s, int(rs)))]
+    out.append(("Collect the result: Table IV with RL vs PSO in %, learning curves, parameters per "
+                "regime, the final policies, README",
+                ["vo-rl", "report", "--out", results, "--evaluation", f"{results}/evaluation", *runs,
+                 *[a for s in s_values for a in ("--pso", pso_path(p, s))],
+                 "--headroom", f"{results}/headroom_train", "--headroom", f"{results}/headroom",
+                 "--command", p.get("command", "python pipelines/experiment.py")]))
     return out
 
 

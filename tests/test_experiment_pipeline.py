@@ -102,8 +102,18 @@ def test_steps_read_what_earlier_steps_write():
             pols = [argv[i + 1].split("=", 1)[-1] for i, a in enumerate(argv) if a == "--policy"]
             assert all(x in written for x in pols if not x.startswith("static:"))
             assert sum(x.startswith(p["runs_dir"]) for x in pols) == len(p["s"]) * len(p["rl_seeds"])
+            written.add(argv[argv.index("--out") + 1])
+        if cmd == "headroom":
+            written.add(argv[argv.index("--out") + 1])
+        if cmd == "probe":
+            assert argv[argv.index("--encoder") + 1] in written
+        if cmd == "report":
+            assert argv[argv.index("--out") + 1] == p["results_dir"]
+            inputs = [argv[i + 1] for i, a in enumerate(argv) if a in ("--evaluation", "--run", "--pso", "--headroom")]
+            assert inputs and all(x in written for x in inputs)
+            assert sum(a == "--run" for a in argv) == len(p["s"]) * len(p["rl_seeds"])
     names = [argv[1] for _, argv in steps]
-    assert names.count("headroom") == 2 and names[-1] == "evaluate"
+    assert names.count("headroom") == 2 and names[-3:] == ["evaluate", "probe", "report"]
 
 
 def test_tiny_keeps_the_protocol():

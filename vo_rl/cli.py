@@ -414,6 +414,55 @@ def headroom(
 
 
 @app.command()
+def probe(
+    data: list[str] = typer.Option(..., "--data", help="Store(s) with both splits and cached embeddings "
+                                   "(`vo-rl embed`; repeat for 10/20/40 Hz stores)."),
+    encoder: str = typer.Option(..., "--encoder", help="Frozen encoder directory whose cached embeddings are probed."),
+    out: str = typer.Option(..., "--out", help="Output folder (probe.md, probe.json)."),
+    config: str = typer.Option(None, "--config", help="Training YAML: splits and regimes [default: "
+                               "configs/train.yaml, shipped with vo-adapt]."),
+    section: str = typer.Option("train", "--section", help="Section of --config."),
+    model: str = typer.Option("ridge", "--model", help="Linear classifier: ridge (RidgeClassifierCV) or "
+                              "logistic (LogisticRegressionCV); regularisation by CV on the training split."),
+) -> None:
+    """Linear probe of the frozen embeddings: fit regime labels on the training split, report the
+    accuracy per regime on the test split (chance 1/3). Can the policy see the regimes at all?"""
+    from vo_rl.configs import resolve_config
+    from vo_rl.encoder.probe import ProbeConfig
+    from vo_rl.encoder.probe import probe as run
+
+    cfg = ProbeConfig(data=tuple(data), encoder=encoder, out=out, config=str(resolve_config(config, "train.yaml")),
+                      section=section, model=model)
+    res = run(cfg)
+    per = ", ".join(f"{k} {100 * v:.1f} %" for k, v in res["test_per_regime"].items() if v is not None)
+    print(f"{out}: probe.md, probe.json: test accuracy {100 * res['test_accuracy']:.1f} % ({per}; chance "
+          f"{100 * res['chance']:.1f} %)")
+
+
+@app.command()
+def report(
+    out: str = typer.Option(..., "--out", help="Results folder written into (e.g. results/experiment)."),
+    evaluation: str = typer.Option(..., "--evaluation", help="`vo-rl evaluate --out` folder (table_runs.csv, records/)."),
+    run: list[str] = typer.Option(..., "--run", help="PPO run directory (repeat): learning curves and policies/."),
+    pso: list[str] = typer.Option(None, "--pso", help="PSO result YAML (repeat); copied into --out if elsewhere."),
+    headroom: list[str] = typer.Option(None, "--headroom", help="`vo-rl headroom --out` folder (repeat; linked)."),
+    method: str = typer.Option("RL", "--method", help="Table method whose change is reported."),
+    baseline: str = typer.Option("PSO", "--baseline", help="Table method it is compared with."),
+    command: str = typer.Option("", "--command", help="The command that ran the experiment (README)."),
+) -> None:
+    """Collect an experiment into a small folder: Table IV with the RL vs PSO change in %, learning
+    curves, parameters per regime, the final policies (one shared encoder), the PSO results, a README."""
+    from vo_rl.evaluation.report import ReportConfig
+    from vo_rl.evaluation.report import report as run_report
+
+    cfg = ReportConfig(out=out, evaluation=evaluation, runs=tuple(run), pso=tuple(pso or ()),
+                       headroom=tuple(headroom or ()), method=method, baseline=baseline, command=command)
+    paths = run_report(cfg)
+    print(paths["table.md"].read_text(), end="")
+    print(f"{out}: " + ", ".join(sorted(paths)))
+
+
+@app.command()
 def export(
     run_dir: str = typer.Argument(..., help="Run directory written by `vo-rl train`."),
     format: str = typer.Option("onnx", "--format", help="onnx (onnxruntime) or torchscript (torch.jit.load)."),
