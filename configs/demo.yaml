@@ -22,6 +22,15 @@ pretrain:
     train: ["DemoTrain/*"]
     test: ["DemoTest/*"]
 
+# The committed experiment policies on the demo's fresh hard scene (pipelines/demo.py, `pipeline:
+# experiment_policies`): `vo-rl evaluate --config configs/demo.yaml --section experiment_policies`.
+# Merged over `train` above, whose env settings are vo_rl's defaults, the experiment's too (a test
+# holds the two equal): only the split differs.
+experiment_policies:
+  splits:
+    train: []                  # none: the policies were trained by `make experiment`
+    test: ["DemoHardTest/*"]
+
 # The demo pipeline itself (pipelines/demo.py): fixture scenes, rates, baselines, outputs.
 pipeline:
   size: 128                    # px, square fixture frames
@@ -38,4 +47,19 @@ pipeline:
   encoder_dir: runs/demo/encoder
   run_dir: runs/demo/rl
   results_dir: results/demo
-
+  # Part two: the experiment's committed policies (results/experiment/policies, packed by
+  # `vo-rl report`) and PSO results against OpenVINS defaults on a hard 640 px scene generated here
+  # with a seed no experiment uses (experiment: 0 and 1000, calibration: 7). Skipped, with one line,
+  # while results/experiment/policies/policies.json does not exist. Sized to add about a minute.
+  experiment_policies:
+    policies: results/experiment/policies
+    pso: [results/experiment/pso_s1.yaml, results/experiment/pso_s3.yaml]
+    env: DemoHardTest
+    seed: 4242
+    frames: 8                  # at 10 Hz: 15 updates at 20 Hz
+    size: 640
+    rates_hz: [20]
+    s: [1, 3]
+    section: experiment_policies
+    data_dir: data/demo/experiment_policies
+    results_dir: results/demo/experiment_policies
