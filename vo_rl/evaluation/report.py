@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -38,6 +37,7 @@ from vo_rl.evaluation.curves import write_curves
 from vo_rl.evaluation.readme import readme_text
 from vo_rl.evaluation.regime_params import write_regime_params
 from vo_rl.rl.pack import pack_runs
+from vo_rl.rl.train import git_version
 from vo_rl.scoring.record import read_jsonl
 
 TABLE_NOTE = ("Bold: best among {among} at the same s and rate. Cells are mean / median over frames; "
@@ -74,18 +74,6 @@ class ReportConfig:
     def __post_init__(self) -> None:
         if not self.runs:
             raise UserError("no --run given; expected the experiment's `vo-rl train` run directories")
-
-
-def git_commit(root: Path) -> tuple[str | None, bool | None]:
-    """(HEAD commit, dirty) of the checkout holding this code (None, None outside a git checkout)."""
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
-                                timeout=10).stdout.strip() or None
-        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                                    capture_output=True, text=True, timeout=10).stdout.strip())
-    except (OSError, subprocess.SubprocessError):
-        return None, None
-    return commit, (dirty if commit else None)
 
 
 def write_table(out: Path, runs: Sequence[T.RunSummary], method: str, baseline: str) -> dict[str, Path]:
@@ -150,7 +138,7 @@ def _report(cfg: ReportConfig, out: Path) -> dict[str, Path]:
     steps = read_jsonl(out / "steps.jsonl") if (out / "steps.jsonl").is_file() else []
     eval_meta = json.loads((evaluation / "evaluation.json").read_text()) \
         if (evaluation / "evaluation.json").is_file() else {}
-    commit, dirty = git_commit(Path(__file__).resolve().parents[2])
+    commit, dirty = git_version()
     facts = {"command": cfg.command, "commit": commit, "dirty": dirty, "out": out,
              "evaluation": evaluation, "runs": [Path(r) for r in cfg.runs], "manifest": manifest,
              "pso": [(p, read_yaml_mapping(p)) for p in pso], "headroom": [Path(h) for h in cfg.headroom],

@@ -213,7 +213,8 @@ def load_train_config(path: str | Path, section: str = "train",
 
 
 # ----------------------------------------------------------------------------- run directory
-def _git_version() -> tuple[str | None, bool | None]:
+def git_version() -> tuple[str | None, bool | None]:
+    """(HEAD commit, dirty) of the checkout holding this code; (None, None) outside a git checkout."""
     root = Path(__file__).resolve().parents[2]
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True,
@@ -375,7 +376,7 @@ def _prepare_run_dir(out: Path, cfg: TrainConfig, resume: bool, argv: Sequence[s
             "num_timesteps", 0) >= cfg.total_steps
         return done
     out.mkdir(parents=True, exist_ok=True)
-    commit, dirty = _git_version()
+    commit, dirty = git_version()
 
     _write_json(out / "run.json", {"argv": list(argv), "version": f"vo-adapt {__version__}",
                                    "git_commit": commit, "git_dirty": dirty, "started_utc": _utc(),
