@@ -99,8 +99,13 @@ def fit_probe(train: Embeddings, model: str = "ridge") -> tuple[Any, float]:
     else:
         clf = LogisticRegressionCV(Cs=list(LOGISTIC_CS), cv=cv if cv is not None else 3, max_iter=5000,
                                    scoring="accuracy")
-    with warnings.catch_warnings():  # scikit-learn 1.9 announces changed defaults of arguments not used here
+    with warnings.catch_warnings():
+        # scikit-learn 1.9 announces changed defaults of arguments not used here; the smallest
+        # alphas of the grid can be ill-conditioned on embeddings with dead (constant) channels,
+        # which only means cross-validation will not choose them
         warnings.simplefilter("ignore", FutureWarning)
+        warnings.filterwarnings("ignore", message="Ill-conditioned matrix")
+        warnings.filterwarnings("ignore", message="An ill-conditioned matrix")
         pipe = make_pipeline(StandardScaler(), clf).fit(train.x, train.y)
     reg = float(clf.alpha_) if model == "ridge" else float(np.ravel(clf.C_)[0])
     return pipe, reg
