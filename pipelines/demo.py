@@ -173,6 +173,9 @@ def main() -> int:
     if why_not:
         print(f"demo: {why_not}", flush=True)
     else:
+        missing = [x for x in p["experiment_policies"]["pso"] if x not in pso]
+        if missing:
+            print(f"demo: {', '.join(missing)} not found; evaluating the policies without them", flush=True)
         t_extra = time.perf_counter()
         rc = run_steps(console, extra, len(main_steps) + 1, total)
         if rc != 0:
