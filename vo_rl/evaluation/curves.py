@@ -188,12 +188,20 @@ def plot_curves(curves: Sequence[Curve], s: float, path: str | Path) -> Path:
     return out
 
 
-def write_curves(run_dirs: Sequence[str | Path], out_dir: str | Path) -> dict[str, Path]:
-    """learning_curves.csv and learning_curves_s<S>.png of the runs into ``out_dir``."""
-    out = Path(out_dir)
+def read_curves(run_dirs: Sequence[str | Path]) -> list[Curve]:
+    """Every run's curves (UserError when none of them logged any)."""
     curves = [c for r in run_dirs for c in run_curves(r)]
     if not curves:
         raise UserError(f"{list(map(str, run_dirs))}: no reward curves logged; expected runs of `vo-rl train`")
+    return curves
+
+
+def write_curves(run_dirs: Sequence[str | Path], out_dir: str | Path,
+                 curves: Sequence[Curve] | None = None) -> dict[str, Path]:
+    """learning_curves.csv and learning_curves_s<S>.png of the runs (or of ``curves`` read
+    before) into ``out_dir``."""
+    out = Path(out_dir)
+    curves = read_curves(run_dirs) if curves is None else curves
     paths = {"learning_curves.csv": out / "learning_curves.csv"}
     atomic.write_text(paths["learning_curves.csv"], csv_text(curves))
     for s in sorted({c.s for c in curves}):

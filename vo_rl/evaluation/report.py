@@ -33,10 +33,10 @@ from vo_data import atomic, lock
 from vo_data.config import read_yaml_mapping
 from vo_data.errors import UserError
 from vo_rl.evaluation import table as T
-from vo_rl.evaluation.curves import write_curves
+from vo_rl.evaluation.curves import read_curves, write_curves
 from vo_rl.evaluation.readme import readme_text
 from vo_rl.evaluation.regime_params import write_regime_params
-from vo_rl.rl.pack import pack_runs
+from vo_rl.rl.pack import check_run, pack_runs
 from vo_rl.rl.train import git_version
 from vo_rl.scoring.record import read_jsonl
 
@@ -76,13 +76,19 @@ class ReportConfig:
             raise UserError("no --run given; expected the experiment's `vo-rl train` run directories")
 
 
-def write_table(out: Path, runs: Sequence[T.RunSummary], method: str, baseline: str) -> dict[str, Path]:
-    """table.md and table.csv with the change rows."""
+def table_rows(runs: Sequence[T.RunSummary], method: str, baseline: str) -> tuple[list, list]:
+    """(rows, change rows) of the table (UserError when no block holds both methods)."""
     rows = T.aggregate(runs)
     changes = T.change_rows(rows, method, baseline)
     if not changes:
         raise UserError(f"table: no (s, rate) block holds both {method!r} and {baseline!r}; expected "
                         f"methods {sorted({r.method for r in rows})} to include both (see --method/--baseline)")
+    return rows, changes
+
+
+def write_table(out: Path, rows: Sequence[T.TableRow], changes: Sequence[T.ChangeRow], method: str,
+                baseline: str) -> dict[str, Path]:
+    """table.md and table.csv with the change rows."""
     among = [method, baseline]
     best = T.best_cells(rows, among)
     note = TABLE_NOTE.format(among=" and ".join(among), label=changes[0].label)
@@ -104,12 +110,17 @@ def evaluation_records(evaluation: Path, runs: Sequence[T.RunSummary]) -> dict[t
     return out
 
 
-def copy_pso(out: Path, pso: Sequence[str]) -> list[Path]:
-    """The PSO YAMLs inside ``out`` (copied when they live elsewhere)."""
-    placed = []
+def check_pso(pso: Sequence[str]) -> None:
     for p in map(Path, pso):
         if not p.is_file():
             raise UserError(f"{p}: no such PSO result; expected a YAML written by `vo-rl pso`")
+
+
+def copy_pso(out: Path, pso: Sequence[str]) -> list[Path]:
+    """The PSO YAMLs inside ``out`` (copied when they live elsewhere)."""
+    check_pso(pso)
+    placed = []
+    for p in map(Path, pso):
         dst = out / p.name
         if p.resolve() != dst.resolve() and not (dst.is_file() and dst.read_bytes() == p.read_bytes()):
             with atomic.atomic_path(dst) as tmp:
@@ -127,11 +138,18 @@ def report(cfg: ReportConfig) -> dict[str, Path]:
 
 
 def _report(cfg: ReportConfig, out: Path) -> dict[str, Path]:
+    # Every input is read and checked before anything is written: a bad input leaves no partial report.
     evaluation = Path(cfg.evaluation)
     runs = T.read_runs_csv(evaluation / "table_runs.csv")
-    paths = write_table(out, runs, cfg.method, cfg.baseline)
-    paths.update(write_curves(cfg.runs, out))
-    paths.update(write_regime_params(evaluation_records(evaluation, runs), out))
+    rows, changes = table_rows(runs, cfg.method, cfg.baseline)
+    records = evaluation_records(evaluation, runs)
+    for r in cfg.runs:
+        check_run(Path(r))
+    curves = read_curves(cfg.runs)
+    check_pso(cfg.pso)
+    paths = write_table(out, rows, changes, cfg.method, cfg.baseline)
+    paths.update(write_curves(cfg.runs, out, curves))
+    paths.update(write_regime_params(records, out))
     manifest = pack_runs(cfg.runs, out / "policies")
     paths["policies"] = out / "policies"
     pso = copy_pso(out, cfg.pso)

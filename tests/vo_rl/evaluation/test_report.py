@@ -127,9 +127,22 @@ def test_rerun_writes_the_same_bytes(done):
     assert snap() == first
 
 
-def test_bad_inputs_are_one_clear_error(done, tmp_path):
+def test_bad_inputs_are_one_clear_error_and_write_nothing(done, tmp_path):
+    import shutil
+
     with pytest.raises(UserError, match="table_runs.csv: no such file"):
         _report(done, evaluation=str(tmp_path))
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    with pytest.raises(UserError, match="encoder: .* missing; expected a finished"):
+        _report(done, out=str(fresh), runs=(str(done["runs"][0]), str(done["root"] / "encoder")))
+    shutil.copytree(done["runs"][0], tmp_path / "no_tb")
+    shutil.rmtree(tmp_path / "no_tb" / "tb")
+    with pytest.raises(UserError, match="no tensorboard event files"):
+        _report(done, out=str(fresh), runs=(str(tmp_path / "no_tb"),))
+    with pytest.raises(UserError, match="no such PSO result"):
+        _report(done, out=str(fresh), pso=(str(tmp_path / "pso.yaml"),))
+    assert [p.name for p in fresh.iterdir() if p.name != ".vo-adapt.lock"] == []
     with pytest.raises(UserError, match="no \\(s, rate\\) block holds both 'RL' and 'PPO'"):
         _report(done, baseline="PPO")
     with pytest.raises(UserError, match="no --run"):
