@@ -214,13 +214,16 @@ def load_train_config(path: str | Path, section: str = "train",
 
 # ----------------------------------------------------------------------------- run directory
 def git_version() -> tuple[str | None, bool | None]:
-    """(HEAD commit, dirty) of the checkout holding this code; (None, None) outside a git checkout."""
+    """(HEAD commit, dirty: tracked files other than results/ changed) of the checkout holding this
+    code; (None, None) outside a git checkout."""
     root = Path(__file__).resolve().parents[2]
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True,
                                 text=True, timeout=10).stdout.strip() or None
-        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                                    capture_output=True, text=True, timeout=10).stdout.strip())
+        # results/ is output (results/experiment/ is tracked), not code: it does not make the code dirty
+        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".",
+                                     ":(exclude)results"], cwd=root, capture_output=True, text=True,
+                                    timeout=10).stdout.strip())
     except (OSError, subprocess.SubprocessError):
         return None, None
     return commit, (dirty if commit else None)
