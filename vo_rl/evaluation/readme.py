@@ -139,6 +139,32 @@ def _reevaluate(facts: Mapping[str, Any]) -> list[str]:
     ]
 
 
+def _summary_of(md_path: Path, out: Path, title: str) -> list[str]:
+    """The first table of a report."""
+    lines = md_path.read_text().splitlines()
+    start = next((i for i, line in enumerate(lines) if line.startswith("|")), len(lines))
+    body = []
+    for line in lines[start:]:
+        if not line.startswith("|"):
+            break
+        body.append(line)
+    return [f"### {title} (`{_rel(md_path, out)}`)", "", *body, ""] if body else []
+
+
+def _diagnostics(facts: Mapping[str, Any]) -> list[str]:
+    """Quoted summaries of the headroom reports and the probe, when they are there."""
+    out: Path = facts["out"]
+    parts: list[str] = []
+    for h in facts["headroom"]:
+        if (Path(h) / "headroom.md").is_file():
+            split = "training split" if "train" in Path(h).name else "test split"
+            parts += _summary_of(Path(h) / "headroom.md", out, f"Headroom on the {split}")
+    if (out / "probe.md").is_file():
+        parts += _summary_of(out / "probe.md", out, "Linear probe of the frozen embeddings (regime accuracy)")
+    return (["## Diagnostics", "", "Quoted from the reports (their files say how each is measured).", "",
+             *parts] if parts else [])
+
+
 def readme_text(facts: Mapping[str, Any]) -> str:
     """README.md of a report folder."""
     out: Path = facts["out"]
@@ -167,6 +193,7 @@ def readme_text(facts: Mapping[str, Any]) -> str:
              "work: 'All runs' adds every attempt, resumed and idle ones included).", "",
              *steps_table(facts["steps"]), "",
              "## Result on the unseen test split", "", facts["table_md"].rstrip(), "",
+             *_diagnostics(facts),
              "## Files", "",
              "- `table.md`, `table.csv`: the table above (Table IV layout plus the RL vs PSO change in %); "
              "per-seed rows: `evaluation/table_runs.csv`, seed spread: `evaluation/table_std.csv`.",

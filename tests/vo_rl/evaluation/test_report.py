@@ -103,6 +103,17 @@ def test_readme_says_command_commit_costs_and_how_to_reevaluate(done):
     assert "12 frontend updates at 10 Hz" in text and "64 x 64 px" in text
 
 
+def test_readme_quotes_the_first_table_of_the_probe(done):
+    (done["results"] / "probe.md").write_text("# Probe\n\ntext\n\n| a | b |\n|---|---|\n| 1 | 2 |\n\n"
+                                              "more\n\n| x | y |\n|---|---|\n| 9 | 9 |\n")
+    try:
+        _report(done)
+        text = (done["results"] / "README.md").read_text()
+    finally:
+        (done["results"] / "probe.md").unlink()
+    assert "| a | b |\n|---|---|\n| 1 | 2 |\n\n" in text and "| 9 | 9 |" not in text
+
+
 def test_packed_policy_evaluates_like_the_run(done, tmp_path):
     """`vo-rl evaluate --policy results/policies/<run>` plays the parameters the run played."""
     from vo_rl.evaluation.evaluate import EvalConfig, evaluate
