@@ -3,20 +3,16 @@ experiment policies on a fresh hard scene) is skipped in one line while they are
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
-from test_experiment_pipeline import _command
+from test_experiment_pipeline import _command, load_pipeline
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _demo():
-    spec = importlib.util.spec_from_file_location("demo_pipeline", ROOT / "pipelines" / "demo.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_pipeline("demo")
 
 
 def _parse(argv):
@@ -43,9 +39,7 @@ def test_every_demo_step_parses_with_its_cli():
 
 
 def test_fresh_scene_seed_is_one_no_experiment_uses():
-    exp_spec = importlib.util.spec_from_file_location("experiment_pipeline", ROOT / "pipelines" / "experiment.py")
-    exp = importlib.util.module_from_spec(exp_spec)
-    exp_spec.loader.exec_module(exp)
+    exp = load_pipeline("experiment")
     used = set()
     for tiny in (False, True):
         for _, argv in exp.steps(exp.settings(tiny)):
@@ -70,7 +64,7 @@ def test_absent_policies_skip_in_one_line(tmp_path, monkeypatch):
     mod = _demo()
     p = mod.settings()
     p["experiment_policies"] = dict(p["experiment_policies"], policies=str(tmp_path / "policies"))
-    runs, pso, why = mod.committed_policies(p)
+    runs, _pso, why = mod.committed_policies(p)
     assert runs == [] and "not found" in why and "\n" not in why
     (tmp_path / "policies").mkdir()
     (tmp_path / "policies" / "policies.json").write_text(json.dumps({"runs": [{"name": "rl_s3_seed0", "s": 3.0}]}))

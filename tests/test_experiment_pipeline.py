@@ -18,11 +18,16 @@ import typer
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _pipeline():
-    spec = importlib.util.spec_from_file_location("experiment_pipeline", ROOT / "pipelines" / "experiment.py")
+def load_pipeline(name: str):
+    """``pipelines/<name>.py`` as a module (the pipelines are scripts, not a package)."""
+    spec = importlib.util.spec_from_file_location(f"{name}_pipeline", ROOT / "pipelines" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+def _pipeline():
+    return load_pipeline("experiment")
 
 
 def _command(argv):
@@ -37,7 +42,7 @@ def _command(argv):
 
 
 def _synth_has_difficulty() -> bool:
-    group, cmd, _ = _command(["vo-data", "synth"])
+    _group, cmd, _ = _command(["vo-data", "synth"])
     return any("--difficulty" in p.opts for p in cmd.params)
 
 
@@ -119,7 +124,7 @@ def test_steps_read_what_earlier_steps_write():
 def test_tiny_keeps_the_protocol():
     mod = _pipeline()
     full, tiny = mod.steps(mod.settings(False)), mod.steps(mod.settings(True))
-    kinds = lambda steps: sorted({argv[1] for _, argv in steps})  # noqa: E731
+    kinds = lambda steps: sorted({argv[1] for _, argv in steps})
     assert kinds(full) == kinds(tiny)
     assert sum(argv[1] == "train" for _, argv in full) == 6   # s = 1, 3 x three seeds
 
