@@ -80,6 +80,8 @@ class RunResult:
     frontend_model_ms_mean: float
     frac_below_8: float
     frac_below_20: float
+    n_below_8: int
+    n_below_20: int
     vio_step_ms_mean: float
     frames: int
     params_used: np.ndarray = None
@@ -150,7 +152,7 @@ def run_once(seq: Sequence, method, vio_cfg: VioConfig = VioConfig(), frontend_c
     model_us = update_runtime_us(runtime_cfg or RuntimeModelConfig(), c[:, 0], c[:, 1], c[:, 2], c[:, 3])
     tr = np.asarray(tracked)
     return RunResult(res, a, float(np.mean(total_s)) * 1e3, float(model_us.mean()) * 1e-3,
-                     float((tr < 8).mean()), float((tr < 20).mean()),
+                     float((tr < 8).mean()), float((tr < 20).mean()), int((tr < 8).sum()), int((tr < 20).sum()),
                      float(res.step_s.mean()) * 1e3, n, np.asarray(used, np.float64),
                      np.asarray(method.decision_s, np.float64) * 1e3, first)
 
@@ -194,6 +196,7 @@ def run_figures(r: RunResult) -> dict:
     """The figures of one run as ``vio.json`` lists them."""
     return {"ate_m": r.ate.rmse_m, "frontend_ms": r.frontend_ms_mean, "frontend_model_ms": r.frontend_model_ms_mean,
             "frac_nfts_below_8": r.frac_below_8, "frac_nfts_below_20": r.frac_below_20,
+            "nfts_below_8": r.n_below_8, "nfts_below_20": r.n_below_20, "images": len(r.params_used),
             "vio_step_ms": r.vio_step_ms_mean, "decision_ms": r.decision_ms_mean,
             "decisions": len(r.decision_ms), "distinct_params": len(np.unique(r.params_used, axis=0)),
             "keyframes": len(r.vio.stamp_ns), "ate_poses": len(r.ate.i_est)}
@@ -299,8 +302,11 @@ def _run_vio(url: str, key: str, policies: list[str], runs: int, vio_cfg: VioCon
 # ----------------------------------------------------------------------------- `vo-rl evaluate-vio`
 TABLE_COLUMNS = (("ate_m", "mean", "ATE mean [m]"), ("ate_m", "median", "ATE median [m]"),
                  ("frontend_ms", "mean", "runtime mean [ms]"), ("frontend_ms", "median", "runtime median [ms]"),
-                 ("frac_nfts_below_8", "mean", "N_fts < 8"), ("frac_nfts_below_20", "mean", "N_fts < 20"),
+                 ("frac_nfts_below_8", "mean", "N_fts < 8 share"), ("frac_nfts_below_20", "mean", "N_fts < 20 share"),
                  ("decision_ms", "mean", "policy [ms/decision]"))
+#: The paper's low-feature columns: image counts pooled over every image of every run of every
+#: sequence (Table V: "pooled over all input frames and all ten runs"), not averaged.
+COUNT_COLUMNS = (("nfts_below_8", "N_fts < 8"), ("nfts_below_20", "N_fts < 20"))
 
 
 def table_rows(per_seq: dict[str, dict]) -> list[dict]:
@@ -316,6 +322,8 @@ def table_rows(per_seq: dict[str, dict]) -> list[dict]:
         row = {"method": name, "runs per sequence": len(pooled[keys[0]])}
         for col, stat, head in TABLE_COLUMNS:
             row[head] = float(np.mean([summarise(pooled[k])[col][stat] for k in keys]))
+        for col, head in COUNT_COLUMNS:
+            row[head] = int(sum(r[col] for k in keys for r in pooled[k]))
         rows.append(row)
     return rows
 
@@ -344,14 +352,16 @@ def evaluate_vio(url: str, keys: list[str] | None, policies: list[str], runs: in
         per_seq = {k: run_vio(url, k, policies, runs, vio_cfg, out / k.replace("/", "_"), frames, progress,
                               updates_per_step) for k in keys}
     rows = table_rows(per_seq)
-    heads = ["method", "runs per sequence"] + [h for _, _, h in TABLE_COLUMNS]
+    heads = ["method", "runs per sequence"] + [h for _, _, h in TABLE_COLUMNS[:4]] + [h for _, h in COUNT_COLUMNS] \
+        + [h for _, _, h in TABLE_COLUMNS[4:]]
     md = [(f"Table V: {len(keys)} sequence(s) of {url}, {runs} run(s) per run label, sequences weighted "
            f"equally; RL: one action per {updates_per_step} frontend updates"), "",
           "| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
     for r in rows:
         cells = [r["method"], str(r["runs per sequence"])]
         for h in heads[2:]:
-            cells.append(f"{r[h]:.4f}" if "ATE" in h or "N_fts" in h else f"{r[h]:.2f}")
+            cells.append(str(r[h]) if isinstance(r[h], int) else
+                         f"{r[h]:.4f}" if "ATE" in h or "N_fts" in h else f"{r[h]:.2f}")
         md.append("| " + " | ".join(cells) + " |")
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=heads)

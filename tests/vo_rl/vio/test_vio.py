@@ -128,6 +128,15 @@ def test_evaluate_vio_table_weights_sequences_equally(euroc, uzh, tmp_path):
         assert len(runs) == 2 and runs[0]["ate_m"] == runs[1]["ate_m"]  # a static method is deterministic
         per.append(runs)
     assert float(rows[0]["ATE mean [m]"]) == pytest.approx(np.mean([r[0]["ate_m"] for r in per]))
-    assert float(rows[0]["N_fts < 20"]) == pytest.approx(
+    assert float(rows[0]["N_fts < 20 share"]) == pytest.approx(
         np.mean([np.mean([x["frac_nfts_below_20"] for x in r]) for r in per]))
+    # counts pooled over every image of every run of every sequence, as the paper's Table V
+    pooled = {8: 0, 20: 0}
+    for key in (EUROC_KEY, UZH_KEY):
+        report = json.loads((out / key.replace("/", "_") / "vio.json").read_text())
+        for x in report["methods"]["f25"]["runs"]:  # share x images scored = that run's count
+            assert x["images"] <= report["frames"]
+            for n in pooled:
+                pooled[n] += round(x[f"frac_nfts_below_{n}"] * x["images"])
+    assert int(rows[0]["N_fts < 8"]) == pooled[8] and int(rows[0]["N_fts < 20"]) == pooled[20]
     assert "| f25 |" in (out / "table_vio.md").read_text()
