@@ -52,7 +52,7 @@ def test_train_config_and_static_presets_load_from_an_empty_directory(tmp_path, 
     assert static_params("euroc").fast_threshold == static_params("configs/frontend/euroc.yaml").fast_threshold
 
 
-@pytest.mark.slow
+@pytest.mark.long
 def test_wheel_install_runs_from_an_empty_directory(tmp_path):
     """Build the wheel, install it (not editable) into a fresh venv whose dependencies come from
     this one, and run the commands from an empty folder."""

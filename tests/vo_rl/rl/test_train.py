@@ -4,12 +4,14 @@ after SIGKILL, and the learning test (beats uniformly random actions on regime-d
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import shutil
 import signal
 import subprocess
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -145,25 +147,6 @@ def test_resume_after_sigkill_continues_the_step_count(fixture_store, encoder_di
     assert third.returncode == 0 and load_run(run)[0].num_timesteps == 3072
 
 
-def _mean_rewards(policy, refs, env_cfg, enc_dir, enc_id, steps=400, seed=123):
-    """Mean step reward of ``policy(obs, rng)`` over a fixed seeded stream, overall and per regime."""
-    from vo_rl.rl.env import FrontendEnv
-
-    env = FrontendEnv(refs, env_cfg, seed=0, encoder_dir=enc_dir, encoder_id=enc_id)
-    obs, _ = env.reset(seed=seed)
-    rng = np.random.default_rng(seed)
-    rewards, per, patches = [], {}, {}
-    for _ in range(steps):
-        obs, r, _, trunc, info = env.step(policy(obs, rng))
-        rewards.append(r)
-        per.setdefault(info["regime"], []).append(r)
-        patches.setdefault(info["regime"], []).append(info["patch_size"])
-        if trunc:
-            obs, _ = env.reset()
-    return (float(np.mean(rewards)), {k: float(np.mean(v)) for k, v in per.items()},
-            {k: float(np.mean(v)) for k, v in patches.items()})
-
-
 @pytest.mark.slow
 def test_short_training_beats_uniformly_random_actions(tmp_path, encoder_dir):
     """Fixture data where the best parameters depend on the regime.
@@ -178,48 +161,30 @@ def test_short_training_beats_uniformly_random_actions(tmp_path, encoder_dir):
     0.87 in every regime; we assert 0.6 overall and 0.4 per regime. At this budget the policy
     settles on large patches everywhere (a safe static choice) rather than switching per regime.
     """
-    import torch
     from conftest import make_fixture_store
+    from factories.learning import train_and_score
 
     from vo_rl.encoder.embed import embed_store
-    from vo_rl.encoder.model import read_encoder_meta
-    from vo_rl.rl.policy import DeterministicActor
-    from vo_rl.rl.train import train
-    from vo_rl.streams.splits import resolve_split
 
     store = make_fixture_store(tmp_path / "data", exposure_ms=100.0, noise_sigma=0.2)
     embed_store(store, encoder_dir, show_progress=False)
-    enc_id = read_encoder_meta(encoder_dir)["encoder_id"]
-
-    def uniform(obs, rng):
-        return rng.uniform(-1.0, 1.0, 3).astype(np.float32)
-
+    overrides = {"total_steps": 12288, "n_envs": 2, "vec_env": "dummy", "checkpoint_every": 10**9,
+                 "env": {"reward": {"s": 3.0, "budget_ms": 10.0}},
+                 "ppo": {"n_steps": 256, "batch_size": 128, "lr_start": 1e-3, "lr_end": 1e-4, "ent_coef": 0.0}}
+    # the three seeds side by side (each run's result depends on its seed only, not on the pool)
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=3, mp_context=ctx) as pool:
+        futures = [pool.submit(train_and_score, str(store), str(encoder_dir), str(CONFIG),
+                               str(tmp_path / f"run{seed}"), seed, overrides) for seed in (0, 1, 2)]
+        results = [f.result() for f in futures]
     margins, per_regime = [], []
-    for seed in (0, 1, 2):
-        cfg = load_train_config(CONFIG, overrides={
-            "seed": seed, "total_steps": 12288, "n_envs": 2, "vec_env": "dummy", "encoder": encoder_dir,
-            "checkpoint_every": 10**9, "env": {"reward": {"s": 3.0, "budget_ms": 10.0}},
-            "ppo": {"n_steps": 256, "batch_size": 128, "lr_start": 1e-3, "lr_end": 1e-4,
-                    "ent_coef": 0.0}})
-        t0 = time.perf_counter()
-        run = train([store], cfg, tmp_path / f"run{seed}", progress=False)
-        train_s = time.perf_counter() - t0
-        model, _ = load_run(run)
-        actor = DeterministicActor(model.policy)
-        refs = resolve_split([store], cfg.splits, "train")
-
-        def trained(obs, rng):
-            with torch.no_grad():
-                return actor(torch.as_tensor(obs["obs"])[None]).numpy()[0]
-
-        mine, mine_per, patches = _mean_rewards(trained, refs, cfg.env, encoder_dir, enc_id)
-        rand, rand_per, _ = _mean_rewards(uniform, refs, cfg.env, encoder_dir, enc_id)
-        assert set(mine_per) == set(rand_per) == {"nominal", "blur", "blur_noise"}
-        margins.append(mine - rand)
-        per_regime.append({k: mine_per[k] - rand_per[k] for k in mine_per})
-        print(f"seed {seed}: trained {mine:.3f} vs uniform {rand:.3f} (margin {mine - rand:.3f}) per regime "
-              f"{ {k: round(v, 3) for k, v in per_regime[-1].items()} }, patch sizes {patches}, "
-              f"training {train_s:.0f} s")
+    for seed, r in enumerate(results):
+        assert set(r["mine_per"]) == set(r["rand_per"]) == {"nominal", "blur", "blur_noise"}
+        margins.append(r["mine"] - r["rand"])
+        per_regime.append({k: r["mine_per"][k] - r["rand_per"][k] for k in r["mine_per"]})
+        print(f"seed {seed}: trained {r['mine']:.3f} vs uniform {r['rand']:.3f} (margin {margins[-1]:.3f}) "
+              f"per regime { {k: round(v, 3) for k, v in per_regime[-1].items()} }, patch sizes "
+              f"{r['patches']}, training {r['train_s']:.0f} s")
     assert float(np.median(margins)) >= 0.6, margins
     for regime in ("nominal", "blur", "blur_noise"):
         assert float(np.median([p[regime] for p in per_regime])) >= 0.4, (regime, per_regime)
