@@ -1,0 +1,93 @@
+method: PSO
+params:
+  fast_threshold: 0
+  patch_size: 15
+  ransac_px: 3.0
+action:
+- -1.0
+- -0.39075470327656836
+- 1.0
+reward: 1.4742323198095353
+initial_swarm:
+  best_reward: 0.9497094231927702
+  mean_reward: -3.753656189453839
+s: 3.0
+budget: 120
+particles: 12
+seed: 0
+data:
+- /work/exp/data/experiment/store_10hz.zarr
+- /work/exp/data/experiment/store_20hz.zarr
+- /work/exp/data/experiment/store_40hz.zarr
+split: train
+trajectories:
+- /work/exp/data/experiment/store_10hz.zarr::HardTrain00/Data_hard/P000
+- /work/exp/data/experiment/store_10hz.zarr::HardTrain01/Data_hard/P000
+- /work/exp/data/experiment/store_10hz.zarr::HardTrain02/Data_hard/P000
+- /work/exp/data/experiment/store_10hz.zarr::HardTrain03/Data_hard/P000
+- /work/exp/data/experiment/store_20hz.zarr::HardTrain00/Data_hard/P000
+- /work/exp/data/experiment/store_20hz.zarr::HardTrain01/Data_hard/P000
+- /work/exp/data/experiment/store_20hz.zarr::HardTrain02/Data_hard/P000
+- /work/exp/data/experiment/store_20hz.zarr::HardTrain03/Data_hard/P000
+- /work/exp/data/experiment/store_40hz.zarr::HardTrain00/Data_hard/P000
+- /work/exp/data/experiment/store_40hz.zarr::HardTrain01/Data_hard/P000
+- /work/exp/data/experiment/store_40hz.zarr::HardTrain02/Data_hard/P000
+- /work/exp/data/experiment/store_40hz.zarr::HardTrain03/Data_hard/P000
+env:
+  updates_per_step: 1
+  max_episode_steps: 0
+  fourier_bands: 17
+  frontend:
+    num_pts: 200
+    grid_x: 5
+    grid_y: 5
+    min_px_dist: 10
+    border_px: 10
+    pyr_levels: 5
+    klt_max_iter: 30
+    klt_eps: 0.01
+    klt_min_eig: 0.0001
+    ransac_confidence: 0.999
+    ransac_max_iter: 1000
+    ransac_min_points: 10
+    ransac_seed: -1
+    histogram: histogram
+    clahe_clip_limit: 10.0
+    clahe_tiles: 8
+    subpix_half_win: 5
+    subpix_max_iter: 20
+    subpix_eps: 0.001
+  reward:
+    s: 3.0
+    budget_ms: 100.0
+  runtime_model:
+    tau_c_us: 187.9201
+    nu1: 0.0731
+    nu2: 0.0166
+    nu3: 0.001
+    nu4: 2.4456
+    nu5: 0.1042
+    nu6: 0.005
+    beta0: 10.0
+    platform: AMD Ryzen 9 9950X3D (seed paper, Table II)
+  loader:
+    schedule:
+      regimes:
+      - nominal
+      - blur
+      - blur_noise
+      probabilities:
+      - 0.4
+      - 0.3
+      - 0.3
+      min_hold: 16
+      max_hold: 64
+    shuffle: true
+    prefetch: true
+data_fingerprint: 6f1fce467a2458dff71ca8de47719f44175fdca7c57a9f3a8bf1b4cc030403bd
+workers: 2
+evaluations_unique: 88
+n_frames: 824
+config: configs/experiment.yaml:s3
+optimizer: nevergrad 1.0.12 ConfiguredPSO(omega=0.7213, phip=1.1931, phig=1.1931)
+producer: vo-adapt 0.1.0
