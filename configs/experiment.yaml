@@ -102,4 +102,4 @@ paper:
   projected_cost: "6 PPO runs x 5e7 transitions = 3e8 transitions; at about 31 ms per 640 px
     transition per core (measured for one play, docs/experiment.md) that is about 54 days on 2
     cores: the paper's 256 parallel environments need a many-core host. The pipeline: size above
-    projects to about 10 h on 2 idle cores (PPO 5 h, PSO up to 2.6 h, headroom 1.4 h)"
+    ran in 91 min on 2 cores (pretrain 47 min, PPO 6 x 5.5 min, PSO 2 x 10 min; docs/experiment.md)"
