@@ -321,13 +321,7 @@ def test_occlusion_codes_agree_with_independent_visibility(difficulty):
 
 
 def test_same_seed_same_bytes_other_seed_other_bytes(tmp_path, raw_root):
-    def digest(root):
-        h = hashlib.sha256()
-        for p in sorted(root.rglob("*")):
-            if p.is_file():
-                h.update(str(p.relative_to(root)).encode())
-                h.update(p.read_bytes())
-        return h.hexdigest()
+    digest = _tree_digest
 
     again = tmp_path / "again"
     write_synth(again, SynthConfig(env=ENV, trajectories=2, frames=6, size=64, seed=SEED), progress=False)

@@ -212,18 +212,26 @@ class EvalConfig:
     video: bool = False
 
     def __post_init__(self) -> None:
-        if not self.data:
-            raise UserError("no --data given; expected at least one store")
-        if not self.rates_hz:
-            raise UserError("no --rates given; expected e.g. --rates 10 20 40")
-        if not self.s:
-            raise UserError("no --s given; expected e.g. --s 1 3")
-        for r in self.rates_hz:
-            check_range("--rates", r, 0.0, 10000.0, lo_open=True)
-        for s in self.s:
-            check_range("--s", s, 0.0, 1000.0, lo_open=True)
-        check_range("--seed", self.seed, 0, 2**32 - 1)
-        check_range("--workers", self.workers, 1, 256)
+        check_play_options(self, rates_example="10 20 40")
+
+
+def check_play_options(cfg: Any, rates_example: str, split: str | None = None) -> None:
+    """The option checks ``vo-rl evaluate`` and ``vo-rl headroom`` share (``cfg`` has ``data``,
+    ``rates_hz``, ``s``, ``seed``, ``workers``); ``split`` is checked too when given."""
+    if not cfg.data:
+        raise UserError("no --data given; expected at least one store")
+    if split is not None and split not in ("train", "test"):
+        raise UserError(f"--split {split}: expected train or test")
+    if not cfg.rates_hz:
+        raise UserError(f"no --rates given; expected e.g. --rates {rates_example}")
+    if not cfg.s:
+        raise UserError("no --s given; expected e.g. --s 1 3")
+    for r in cfg.rates_hz:
+        check_range("--rates", r, 0.0, 10000.0, lo_open=True)
+    for s in cfg.s:
+        check_range("--s", s, 0.0, 1000.0, lo_open=True)
+    check_range("--seed", cfg.seed, 0, 2**32 - 1)
+    check_range("--workers", cfg.workers, 1, 256)
 
 
 def load_settings(cfg: EvalConfig, methods: Sequence[MethodSpec]) -> tuple[Any, Any, str]:

@@ -73,14 +73,14 @@ import numpy as np
 
 from vo_data import atomic, lock, pool
 from vo_data import store as vstore
-from vo_data.config import check_range, config_to_dict, read_yaml_mapping
+from vo_data.config import config_to_dict, read_yaml_mapping
 from vo_data.errors import UserError
 from vo_data.regimes import Regime
 from vo_rl import __version__
 from vo_rl.baselines.presets import static_params
 from vo_rl.baselines.pso import load_pso_result
 from vo_rl.evaluation import table as T
-from vo_rl.evaluation.evaluate import refs_by_rate
+from vo_rl.evaluation.evaluate import check_play_options, refs_by_rate
 from vo_rl.frontend.config import FrontendParams
 from vo_rl.rl.rollout import StaticController, play
 from vo_rl.rl.train import TrainConfig, load_train_config
@@ -233,20 +233,7 @@ class HeadroomConfig:
     pooled: bool = False
 
     def __post_init__(self) -> None:
-        if not self.data:
-            raise UserError("no --data given; expected at least one store")
-        if self.split not in ("train", "test"):
-            raise UserError(f"--split {self.split}: expected train or test")
-        if not self.rates_hz:
-            raise UserError("no --rates given; expected e.g. --rates 20")
-        if not self.s:
-            raise UserError("no --s given; expected e.g. --s 1 3")
-        for r in self.rates_hz:
-            check_range("--rates", r, 0.0, 10000.0, lo_open=True)
-        for s in self.s:
-            check_range("--s", s, 0.0, 1000.0, lo_open=True)
-        check_range("--seed", self.seed, 0, 2**32 - 1)
-        check_range("--workers", self.workers, 1, 256)
+        check_play_options(self, rates_example="20", split=self.split)
 
 
 @dataclass(frozen=True)

@@ -78,8 +78,6 @@ class RunResult:
     ate: AteResult
     frontend_ms_mean: float
     frontend_model_ms_mean: float
-    frac_below_8: float
-    frac_below_20: float
     n_below_8: int
     n_below_20: int
     vio_step_ms_mean: float
@@ -87,6 +85,19 @@ class RunResult:
     params_used: np.ndarray = None
     decision_ms: np.ndarray = None
     first_frame: int = 0
+
+    @property
+    def images(self) -> int:
+        """Images the frontend ran on (from ``first_frame``)."""
+        return len(self.params_used)
+
+    @property
+    def frac_below_8(self) -> float:
+        return self.n_below_8 / self.images
+
+    @property
+    def frac_below_20(self) -> float:
+        return self.n_below_20 / self.images
 
     @property
     def decision_ms_mean(self) -> float:
@@ -152,7 +163,7 @@ def run_once(seq: Sequence, method, vio_cfg: VioConfig = VioConfig(), frontend_c
     model_us = update_runtime_us(runtime_cfg or RuntimeModelConfig(), c[:, 0], c[:, 1], c[:, 2], c[:, 3])
     tr = np.asarray(tracked)
     return RunResult(res, a, float(np.mean(total_s)) * 1e3, float(model_us.mean()) * 1e-3,
-                     float((tr < 8).mean()), float((tr < 20).mean()), int((tr < 8).sum()), int((tr < 20).sum()),
+                     int((tr < 8).sum()), int((tr < 20).sum()),
                      float(res.step_s.mean()) * 1e3, n, np.asarray(used, np.float64),
                      np.asarray(method.decision_s, np.float64) * 1e3, first)
 
@@ -196,7 +207,7 @@ def run_figures(r: RunResult) -> dict:
     """The figures of one run as ``vio.json`` lists them."""
     return {"ate_m": r.ate.rmse_m, "frontend_ms": r.frontend_ms_mean, "frontend_model_ms": r.frontend_model_ms_mean,
             "frac_nfts_below_8": r.frac_below_8, "frac_nfts_below_20": r.frac_below_20,
-            "nfts_below_8": r.n_below_8, "nfts_below_20": r.n_below_20, "images": len(r.params_used),
+            "nfts_below_8": r.n_below_8, "nfts_below_20": r.n_below_20, "images": r.images,
             "vio_step_ms": r.vio_step_ms_mean, "decision_ms": r.decision_ms_mean,
             "decisions": len(r.decision_ms), "distinct_params": len(np.unique(r.params_used, axis=0)),
             "keyframes": len(r.vio.stamp_ns), "ate_poses": len(r.ate.i_est)}
