@@ -63,7 +63,13 @@ pipeline:
   sections: {1: s1, 3: s3}     # config section of the PPO runs at each s
   rl_seeds: [0, 1, 2]
   pretrain_steps: 1500
-  pso: {budget: 40, particles: 8}
+  # PSO per s, raised until it is within 0.5 % of the training grid's best static (issue 14):
+  pso:
+    1: {budget: 40, particles: 8}      # +2.2 % over the grid's best at s = 1 (headroom_train)
+    3: {budget: 120, particles: 12}    # 40 evaluations gave -18.9 % at s = 3, 120 gave -0.96 %
+  # PPO starts at PSO's setting of its s ('' = SB3's start, the action space's centre: at s = 3 the
+  # first run's policies never left its expensive centre in 20 480 transitions, docs/experiment.md)
+  rl_init: pso
   headroom_grid: ""            # test split: "" = vo-rl headroom's default 120-point grid
   # training split (PSO's check): 5 x 3 x 3 = 45 points, a third of the default's cost
   headroom_train_grid: "10,20,40,80,160:11,15,21:0.99,2.01,3.0"

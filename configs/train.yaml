@@ -57,6 +57,7 @@ train:
     net_vf: [256, 256]
     activation: tanh
     log_std_init: 0.0
+    init_action: ""            # "": SB3's (the action space's centre); static:... or a pso .yaml
 
 # `make demo`: a short run on the fixture scenes (2 workers, a few thousand transitions).
 demo:

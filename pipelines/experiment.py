@@ -1,8 +1,9 @@
 """`make experiment`: the paper's protocol on hard synthetic scenes, through the real command lines.
 
 Hard training environments and unseen hard test environments (``vo-data synth --difficulty hard``,
-``Data_hard``), 10/20/40 Hz, three regime streams; encoder pretraining; PPO at s = 1 and s = 3 with
-three seeds each; PSO at s = 1 and s = 3 on the training split; ``vo-rl headroom`` on the training
+``Data_hard``), 10/20/40 Hz, three regime streams; encoder pretraining; PSO at s = 1 and s = 3 on
+the training split; PPO at s = 1 and s = 3 with three seeds each, starting at PSO's setting of the
+same s (``rl_init: pso``; ``''`` starts at the action space's centre and runs PPO before PSO); ``vo-rl headroom`` on the training
 split (the grid PSO is compared with, same schedule seed as PSO) and on the test split; ``vo-rl
 evaluate`` of RL, PSO and OpenVINS defaults on the test split; ``vo-rl probe`` (a linear probe of the
 frozen embeddings) and ``vo-rl report`` (Table IV with the RL vs PSO change in %, learning curves,
@@ -76,6 +77,18 @@ def pso_path(p: dict, s: float) -> str:
     return str(Path(p["results_dir"]) / f"pso_s{s:g}.yaml")
 
 
+def pso_budget(p: dict, s: float) -> tuple[int, int]:
+    """(evaluations, particles) of PSO at ``s``: ``pso: {budget, particles}`` for every s, or
+    ``pso: {S: {budget, particles}, ...}`` per s."""
+    spec = p["pso"]
+    if "budget" not in spec:
+        spec = {float(k): v for k, v in spec.items()}.get(float(s))
+        if spec is None:
+            raise SystemExit(f"experiment: pso has no entry for s = {s:g}; expected pso: {{{s:g}: "
+                             "{budget: N, particles: M}}")
+    return int(spec["budget"]), int(spec["particles"])
+
+
 def steps(p: dict) -> list[tuple[str, list[str]]]:
     """The experiment as (title, argv) pairs, in order."""
     cfg, rates, seed, workers = p["config"], [int(r) for r in p["rates_hz"]], int(p["seed"]), str(p["workers"])
@@ -107,18 +120,26 @@ def steps(p: dict) -> list[tuple[str, list[str]]]:
                  "--steps", str(p["pretrain_steps"]), "--quiet"]))
     out += [(f"Cache embeddings at {r} Hz", ["vo-rl", "embed", store(p, r), "--encoder", enc, "--quiet"])
             for r in rates]
+    rl_init = str(p.get("rl_init", ""))
+    if rl_init not in ("", "pso"):
+        raise SystemExit(f"experiment: rl_init = {rl_init!r}: expected '' (the action space's centre) or pso")
+    ppo: list[tuple[str, list[str]]] = []
     for s in s_values:
+        start = ["--init-action", pso_path(p, s)] if rl_init == "pso" else []
         for rs in p["rl_seeds"]:
-            out.append((f"PPO at s = {s:g}, seed {rs}",
+            ppo.append((f"PPO at s = {s:g}, seed {rs}" + (", starting at PSO's setting" if start else ""),
                         ["vo-rl", "train", *data, "--config", cfg, "--section", sections[s],
-                         "--out", rl_run(p, s, int(rs)), "--encoder", enc, "--seed", str(rs), "--resume",
-                         "--quiet"]))
+                         "--out", rl_run(p, s, int(rs)), "--encoder", enc, "--seed", str(rs), *start,
+                         "--resume", "--quiet"]))
+    pso = []
     for s in s_values:
-        out.append((f"PSO at s = {s:g} on the training split",
+        budget, particles = pso_budget(p, s)
+        pso.append((f"PSO at s = {s:g} on the training split ({budget} evaluations)",
                     ["vo-rl", "pso", *data, "--split", "train", "--config", cfg, "--section", sections[s],
-                     "--s", f"{s:g}", "--out", pso_path(p, s), "--budget", str(p["pso"]["budget"]),
-                     "--particles", str(p["pso"]["particles"]), "--workers", workers, "--seed", str(seed),
+                     "--s", f"{s:g}", "--out", pso_path(p, s), "--budget", str(budget),
+                     "--particles", str(particles), "--workers", workers, "--seed", str(seed),
                      "--quiet"]))
+    out += pso + ppo if rl_init == "pso" else ppo + pso  # a policy that starts at PSO's setting needs it first
     hr = ["--s", *map(lambda v: f"{v:g}", s_values), "--config", cfg, "--workers", workers,
           "--seed", str(seed), "--quiet"]
     grid_test = ["--grid", str(p["headroom_grid"])] if p.get("headroom_grid") else []

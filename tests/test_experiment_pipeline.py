@@ -98,6 +98,9 @@ def test_steps_read_what_earlier_steps_write():
             written.add(argv[argv.index("--out") + 1])
         if cmd == "train":
             assert argv[argv.index("--encoder") + 1] in written
+            if p.get("rl_init") == "pso":  # the PSO result of the run's own s, written before
+                start = argv[argv.index("--init-action") + 1]
+                assert start in written and f"pso_s{_section_s(p, argv):g}." in start
         if cmd == "pso":
             written.add(argv[argv.index("--out") + 1])
         if cmd == "headroom":
@@ -119,6 +122,25 @@ def test_steps_read_what_earlier_steps_write():
             assert sum(a == "--run" for a in argv) == len(p["s"]) * len(p["rl_seeds"])
     names = [argv[1] for _, argv in steps]
     assert names.count("headroom") == 2 and names[-3:] == ["evaluate", "probe", "report"]
+
+
+def _section_s(p: dict, argv: list[str]) -> float:
+    section = argv[argv.index("--section") + 1]
+    return next(float(s) for s, sec in p["sections"].items() if sec == section)
+
+
+def test_pso_budget_per_s_and_the_policies_start():
+    mod = _pipeline()
+    p = mod.settings(False)
+    assert p["rl_init"] == "pso"
+    assert mod.pso_budget(p, 1.0) == (40, 8) and mod.pso_budget(p, 3.0) == (120, 12)
+    assert mod.pso_budget(mod.settings(True), 3.0) == (4, 2)  # one entry for every s
+    with pytest.raises(SystemExit, match="no entry for s = 2"):
+        mod.pso_budget(p, 2.0)
+    centre = mod.steps(mod.settings(False, overrides=["rl_init=''"]))
+    assert not any("--init-action" in argv for _, argv in centre)
+    with pytest.raises(SystemExit, match="rl_init"):
+        mod.steps(mod.settings(False, overrides=["rl_init=centre"]))
 
 
 def test_tiny_keeps_the_protocol():

@@ -201,6 +201,10 @@ def train(
     encoder: str = typer.Option(None, "--encoder", help="Frozen encoder directory (overrides `encoder:`)."),
     dummy_vec_env: bool = typer.Option(False, "--dummy-vec-env",
                                        help="Run all envs in this process (DummyVecEnv) instead of spawned workers."),
+    init_action: str = typer.Option(None, "--init-action",
+                                    help="Start the policy at a static setting: static:openvins, "
+                                         "static:FAST,PATCH,RANSAC or a `vo-rl pso` result .yaml "
+                                         "[default: ppo.init_action; '' = the action space's centre]."),
     resume: bool = typer.Option(False, "--resume", help="Continue from the newest checkpoint in --out."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
@@ -210,6 +214,8 @@ def train(
 
     overrides = {"total_steps": total_steps, "n_envs": n_envs, "seed": seed, "device": device,
                  "encoder": encoder, "vec_env": "dummy" if dummy_vec_env else None}
+    if init_action is not None:
+        overrides["ppo"] = {"init_action": init_action}
     from vo_rl.configs import resolve_config
 
     cfg = load_train_config(resolve_config(config, "train.yaml"), section, overrides)

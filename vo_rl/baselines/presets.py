@@ -18,7 +18,9 @@ from __future__ import annotations
 import dataclasses
 import re
 from pathlib import Path
+from typing import Any
 
+from vo_data.config import read_yaml_mapping
 from vo_data.errors import UserError
 from vo_rl import configs
 from vo_rl.frontend.config import FrontendParams, load_frontend_preset
@@ -71,3 +73,23 @@ def static_params(spec: str, preset_dir: Path = PRESET_DIR):
                               ransac_px=float(values["ransac_px"]))
     except UserError as e:
         raise UserError(f"static:{spec}: {e}") from None
+
+
+def load_pso_result(path: str | Path) -> dict[str, Any]:
+    """A ``vo-rl pso`` result YAML, with ``frontend_params`` (``FrontendParams``) added."""
+
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: file not found; expected a result of `vo-rl pso`")
+    data = read_yaml_mapping(path)
+    if not isinstance(data.get("params"), dict) or "s" not in data:
+        raise UserError(f"{path}: no params/s; expected a result of `vo-rl pso`")
+    pr = data["params"]
+    try:
+        params = FrontendParams(fast_threshold=pr["fast_threshold"], patch_size=pr["patch_size"],
+                                ransac_px=pr["ransac_px"])
+    except KeyError as e:
+        raise UserError(f"{path}: params has no {e}; expected fast_threshold, patch_size, ransac_px") from None
+    except UserError as e:
+        raise UserError(f"{path}: params: {e}") from None
+    return dict(data, frontend_params=params)

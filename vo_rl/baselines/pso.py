@@ -284,23 +284,3 @@ def optimise_static(stores: Sequence[str], config: str, section: str, split: str
     }
     atomic.write_yaml(out, result)
     return result
-
-
-def load_pso_result(path: str | Path) -> dict[str, Any]:
-    """A ``vo-rl pso`` result YAML, with ``frontend_params`` (``FrontendParams``) added."""
-
-    path = Path(path)
-    if not path.is_file():
-        raise UserError(f"{path}: file not found; expected a result of `vo-rl pso`")
-    data = read_yaml_mapping(path)
-    if not isinstance(data.get("params"), dict) or "s" not in data:
-        raise UserError(f"{path}: no params/s; expected a result of `vo-rl pso`")
-    pr = data["params"]
-    try:
-        params = FrontendParams(fast_threshold=pr["fast_threshold"], patch_size=pr["patch_size"],
-                                ransac_px=pr["ransac_px"])
-    except KeyError as e:
-        raise UserError(f"{path}: params has no {e}; expected fast_threshold, patch_size, ransac_px") from None
-    except UserError as e:
-        raise UserError(f"{path}: params: {e}") from None
-    return dict(data, frontend_params=params)

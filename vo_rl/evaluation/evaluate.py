@@ -51,7 +51,7 @@ from vo_data.errors import UserError
 from vo_data.pool import run_jobs
 from vo_rl import __version__
 from vo_rl.baselines.presets import static_params
-from vo_rl.baselines.pso import load_pso_result
+from vo_rl.baselines.presets import load_pso_result
 from vo_rl.evaluation import plots
 from vo_rl.evaluation import table as T
 from vo_rl.rl.rollout import PolicyController, StaticController, play

@@ -78,7 +78,7 @@ from vo_data.errors import UserError
 from vo_data.regimes import Regime
 from vo_rl import __version__
 from vo_rl.baselines.presets import static_params
-from vo_rl.baselines.pso import load_pso_result
+from vo_rl.baselines.presets import load_pso_result
 from vo_rl.evaluation import table as T
 from vo_rl.evaluation.evaluate import check_play_options, refs_by_rate
 from vo_rl.frontend.config import FrontendParams

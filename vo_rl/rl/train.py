@@ -54,6 +54,8 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import cv2
+import numpy as np
+import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.utils import LinearSchedule, set_random_seed
@@ -64,12 +66,14 @@ from vo_data import store as vstore
 from vo_data.config import check_choice, check_range, config_to_dict, load_config, read_yaml_mapping
 from vo_data.errors import UserError
 from vo_rl import __version__
+from vo_rl.baselines.presets import load_pso_result, static_params
 from vo_rl.encoder.model import read_encoder_meta
 from vo_rl.rl import env as venv
 from vo_rl.rl.callbacks import CheckpointOnRollout, RewardTermsLogger, RichProgress, TorchThreads
 from vo_rl.rl.env import EnvConfig, FrontendEnv
 from vo_rl.rl.policy import ACTIVATIONS, PrivilegedCriticPolicy
 from vo_rl.rl.vec import GroupedSubprocVecEnv
+from vo_rl.scoring.params import action_from_params
 from vo_rl.streams.splits import SplitConfig, TrajRef, resolve_split
 
 CHECKPOINT_RE = re.compile(r"ckpt_(\d+)_steps\.zip$")
@@ -91,6 +95,13 @@ class PPOConfig:
         net_pi, net_vf: actor and critic MLP sizes ([256, 256] each).
         activation: "tanh" (SB3's default for PPO; the paper does not state it) or "relu".
         log_std_init: initial log std of the Gaussian policy (SB3 default 0).
+        init_action: where the actor's mean action starts. ``""`` (SB3's): the centre of the
+            action space (FAST 105, patch 23 px, RANSAC 0.77 px), the action head's weights
+            orthogonal with gain 0.01. Otherwise a static setting, ``static:NAME`` /
+            ``static:FAST,PATCH,RANSAC`` (as ``vo-rl evaluate --policy``) or the path of a ``vo-rl
+            pso`` result: the head's bias is that setting's action (grid-bin centre) and its
+            weights start at 0, so the untrained policy is exactly that static setting and PPO
+            learns the adaptation around it (docs/training.md, "Where the policy starts").
     """
 
     gamma: float = 0.99
@@ -108,6 +119,7 @@ class PPOConfig:
     net_vf: tuple[int, ...] = (256, 256)
     activation: str = "tanh"
     log_std_init: float = 0.0
+    init_action: str = ""
 
     def __post_init__(self) -> None:
         check_range("gamma", self.gamma, 0.0, 1.0)
@@ -126,6 +138,8 @@ class PPOConfig:
                 check_range(f"{name}[{i}]", n, 1, 65536)
         check_choice("activation", self.activation, ["tanh", "relu"])
         check_range("log_std_init", self.log_std_init, -20.0, 5.0)
+        if self.init_action:
+            initial_action(self.init_action)  # an unknown preset or a missing file: one line now
 
 
 @dataclass(frozen=True)
@@ -357,6 +371,26 @@ def ppo_kwargs(cfg: TrainConfig) -> dict[str, Any]:
     )
 
 
+def initial_action(spec: str) -> np.ndarray:
+    """The action (3,) of ``ppo.init_action`` ``spec``: ``static:...`` or a ``vo-rl pso`` result path."""
+    if spec.startswith("static:"):
+        params = static_params(spec[len("static:"):])
+    elif spec.endswith((".yaml", ".yml")):
+        params = load_pso_result(spec)["frontend_params"]
+    else:
+        raise UserError(f"ppo.init_action = {spec!r}: expected '' (the centre of the action space), "
+                        "static:NAME, static:FAST,PATCH,RANSAC or a `vo-rl pso` result .yaml")
+    return action_from_params(params)
+
+
+def start_policy_at(policy: PrivilegedCriticPolicy, action: np.ndarray) -> None:
+    """Make the untrained actor's mean exactly ``action`` for every observation (bias = action,
+    weights 0; the gradient still reaches the weights, so the next update starts learning)."""
+    with torch.no_grad():
+        policy.action_net.weight.zero_()
+        policy.action_net.bias.copy_(torch.as_tensor(action, dtype=policy.action_net.bias.dtype))
+
+
 def _prepare_run_dir(out: Path, cfg: TrainConfig, resume: bool, argv: Sequence[str],
                      stores: Sequence[str]) -> bool:
     """Create or check the run directory; returns whether a finished run is already there."""
@@ -418,6 +452,9 @@ def _train(stores: Sequence[str], cfg: TrainConfig, out: Path, *, resume: bool, 
     enc_src = Path(cfg.encoder)
     encoder_id = read_encoder_meta(enc_src)["encoder_id"]
     cfg = dataclasses.replace(cfg, encoder=str(enc_src.resolve()))
+    if cfg.ppo.init_action.endswith((".yaml", ".yml")) and not cfg.ppo.init_action.startswith("static:"):
+        cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(
+            cfg.ppo, init_action=str(Path(cfg.ppo.init_action).resolve())))
     stores = vstore.canonical_urls(stores)
     refs = resolve_split(stores, cfg.splits, "train", cfg.env.loader.schedule.regimes)
     if _prepare_run_dir(out, cfg, resume, argv, stores):
@@ -455,6 +492,8 @@ def _learn(refs: list[TrajRef], cfg: TrainConfig, out: Path, encoder_dir: str, e
         else:
             model = PPO(PrivilegedCriticPolicy, vec, device=cfg.device, tensorboard_log=str(out / "tb"),
                         verbose=0, **ppo_kwargs(cfg))
+            if cfg.ppo.init_action:
+                start_policy_at(model.policy, initial_action(cfg.ppo.init_action))
         model.action_space.seed(cfg.seed + done_steps)
         remaining = cfg.total_steps - int(model.num_timesteps)
         start = time.perf_counter()

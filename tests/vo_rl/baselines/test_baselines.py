@@ -116,7 +116,7 @@ def test_pso_on_fixture_data_improves_the_training_reward(tmp_path):
     import yaml
     from conftest import make_fixture_store
 
-    from vo_rl.baselines.pso import load_pso_result
+    from vo_rl.baselines.presets import load_pso_result
     from vo_rl.rl.rollout import StaticController, mean_reward, play
     from vo_rl.rl.train import load_train_config
     from vo_rl.streams.splits import resolve_split

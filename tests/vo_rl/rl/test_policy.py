@@ -83,3 +83,42 @@ def test_deterministic_actor_equals_sb3_predict():
 def test_rejects_flat_observations():
     with pytest.raises(ValueError):
         PrivilegedCriticPolicy(spaces.Box(-1, 1, (5,)), spaces.Box(-1, 1, (3,)), lambda _: 1e-4)
+
+
+def test_init_action_starts_the_actor_at_the_static_setting_and_it_still_learns(tmp_path):
+    """`ppo.init_action`: the untrained deterministic actor plays exactly the given static setting
+    for any observation (checked through the action grid, whose bins are 0.0095 wide for FAST),
+    for a preset, explicit values and a PSO result file; a gradient step then changes the actor."""
+    import yaml
+
+    from vo_data.errors import UserError
+    from vo_rl.frontend.config import FrontendParams
+    from vo_rl.rl.train import initial_action, start_policy_at
+    from vo_rl.scoring.params import params_from_action
+
+    pso = tmp_path / "pso.yaml"
+    pso.write_text(yaml.safe_dump({"method": "PSO", "s": 3.0,
+                                   "params": {"fast_threshold": 0, "patch_size": 15, "ransac_px": 3.0}}))
+    cases = {"static:openvins": FrontendParams(20, 15, 2.008),  # OpenVINS's 2.0 px, snapped to the grid
+             "static:150,41,0.0": FrontendParams(150, 41, 0.0), str(pso): FrontendParams(0, 15, 3.0)}
+    rng = np.random.default_rng(3)
+    for spec, want in cases.items():
+        policy = _policy()
+        start_policy_at(policy, initial_action(spec))
+        actor = DeterministicActor(policy)
+        obs = _batch(rng, 32)
+        obs["obs"] *= 10.0  # far from anything the initialisation could have seen
+        with torch.no_grad():
+            actions = actor(obs["obs"]).numpy()
+        got = {params_from_action(a) for a in actions}
+        assert len(got) == 1
+        (p,) = got
+        assert (p.fast_threshold, p.patch_size) == (want.fast_threshold, want.patch_size)
+        assert abs(p.ransac_px - want.ransac_px) < 1e-3, (spec, p)
+    # the next update moves the actor: the weights get a gradient although they start at 0
+    loss = policy.get_distribution(obs).distribution.mean.pow(2).sum()
+    loss.backward()
+    assert torch.count_nonzero(policy.action_net.weight.grad) > 0
+    for bad in ("openvins", "static:nope", str(tmp_path / "missing.yaml")):
+        with pytest.raises(UserError, match="init_action|no such preset|file not found"):
+            initial_action(bad)
