@@ -1,19 +1,19 @@
 method: PSO
 params:
-  fast_threshold: 23
-  patch_size: 29
-  ransac_px: 2.4793388429752063
+  fast_threshold: 0
+  patch_size: 15
+  ransac_px: 3.0
 action:
-- -0.7774935640166005
-- 0.38036549378492285
-- 0.8154107435944489
-reward: 1.2079278714987751
+- -1.0
+- -0.39075470327656836
+- 1.0
+reward: 1.4742323198095353
 initial_swarm:
-  best_reward: 0.2236505991922122
-  mean_reward: -3.9594934217047535
+  best_reward: 0.9497094231927702
+  mean_reward: -3.753656189453839
 s: 3.0
-budget: 40
-particles: 8
+budget: 120
+particles: 12
 seed: 0
 data:
 - /work/exp/data/experiment/store_10hz.zarr
@@ -85,8 +85,8 @@ env:
     shuffle: true
     prefetch: true
 data_fingerprint: 6f1fce467a2458dff71ca8de47719f44175fdca7c57a9f3a8bf1b4cc030403bd
-workers: 1
-evaluations_unique: 40
+workers: 2
+evaluations_unique: 88
 n_frames: 824
 config: configs/experiment.yaml:s3
 optimizer: nevergrad 1.0.12 ConfiguredPSO(omega=0.7213, phip=1.1931, phig=1.1931)
