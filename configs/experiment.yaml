@@ -25,6 +25,9 @@ train:
     n_epochs: 10
     lr_start: 3.0e-4
     lr_end: 3.0e-5
+    # The policy starts at PSO's setting (pipeline rl_init); a std of 1 (SB3's log_std 0) would
+    # sample nearly the whole [-1, 1] action box around it. 0.37 explores near it.
+    log_std_init: -1.0
 
 s1:
   env: {reward: {s: 1.0}}
