@@ -20,6 +20,9 @@ coefficients, a C++ OpenVINS frontend on a Ryzen 9 9950X3D); the table gives the
 10-90 % range of that ratio over updates, goal <= 1.5 at 640 px. Scenes: the fixture box room
 ``vo-data synth`` writes (seed 1, DemoTest trajectory 0, the demo's test scene) at 20 Hz in the
 three regimes, made by the augment stage's own ``augment_frames``, and the texture mosaic above.
+Next to it, the OpenCV-only frontend's CPU time per update on the same frames against the same
+estimates: what a compiled (C++) KLT and RANSAC get against Table II on the machine at hand, so
+the machine's speed and the implementation's can be told apart.
 
     .venv/bin/python benchmarks/bench_frontend.py [--frames 40] [--size 640] [--repeats 5]
         [--model-sizes 320,640] [--model-params 20:15:2,40:7:1,10:31:3] [--model-only]
@@ -256,11 +259,23 @@ def model_ratios(frames, cfg, K, p, repeats: int) -> dict[str, float]:
             model[i] = rm.step_runtime_ms(model_cfg, r.n_klt, p.patch_size, r.n_ransac, r.N_ransac)
             tracked[i] = not r.detected_on_current
             n_klt[i] = r.n_klt
+    # The same pipeline with OpenCV's C++ LK and RANSAC in place of ours, on the same frames,
+    # against the same estimates (of our counts: its tracks differ slightly): what a compiled
+    # implementation measures against Table II on this machine.
+    cv_cpu = np.full(len(frames), np.inf)
+    for _ in range(repeats):
+        fe_cv = OpenCVFrontend(cfg, K)
+        for i, f in enumerate(frames):
+            c = time.process_time()
+            fe_cv.update(f, p)
+            cv_cpu[i] = min(cv_cpu[i], time.process_time() - c)
     ratio = 1e3 * cpu[tracked] / model[tracked]
+    cv_ratio = 1e3 * cv_cpu[tracked] / model[tracked]
     return dict(cpu_ms=1e3 * float(np.median(cpu[tracked])), model_ms=float(np.median(model[tracked])),
                 ratio=float(np.median(ratio)), p10=float(np.percentile(ratio, 10)),
                 p90=float(np.percentile(ratio, 90)), n_klt=float(np.mean(n_klt[tracked])),
-                updates=int(tracked.sum()))
+                updates=int(tracked.sum()), cv_ms=1e3 * float(np.median(cv_cpu[tracked])),
+                cv_ratio=float(np.median(cv_ratio)))
 
 
 def runtime_model_table(args, cfg: FrontendConfig) -> None:
@@ -272,7 +287,7 @@ def runtime_model_table(args, cfg: FrontendConfig) -> None:
     print(f"measured CPU time / Table II runtime model, per tracked update "
           f"(fastest of {args.repeats} passes; median [10-90 %]); goal <= 1.5 at 640 px")
     print(f"{'size':>5s} {'scene':11s} {'fast:patch:rho':>14s} {'n_klt':>6s} {'cpu ms':>7s} "
-          f"{'model ms':>8s} {'ratio':>6s} {'[10-90 %]':>11s}")
+          f"{'model ms':>8s} {'ratio':>6s} {'[10-90 %]':>11s} {'opencv ms':>9s} {'ratio':>6s}")
     for size in (int(v) for v in args.model_sizes.split(",")):
         scenes, K = room_frames(args.frames, size)
         f, c = size / 2, (size - 1) / 2
@@ -284,7 +299,9 @@ def runtime_model_table(args, cfg: FrontendConfig) -> None:
                 r = model_ratios(frames, cfg, k, p, args.repeats)
                 print(f"{size:5d} {name:11s} {p.fast_threshold:>5d}:{p.patch_size}:{p.ransac_px:<4g} "
                       f"{r['n_klt']:6.0f} {r['cpu_ms']:7.3f} {r['model_ms']:8.3f} {r['ratio']:6.2f} "
-                      f"[{r['p10']:.2f}-{r['p90']:.2f}]")
+                      f"[{r['p10']:.2f}-{r['p90']:.2f}] {r['cv_ms']:9.3f} {r['cv_ratio']:6.2f}")
+    print("opencv: the same pipeline with cv2.calcOpticalFlowPyrLK and cv2.findFundamentalMat (C++) on "
+          "the same frames, against the same estimates: the ratio a compiled frontend gets on this machine")
 
 
 def main() -> None:
