@@ -11,7 +11,8 @@ Run directory (``--out runs/NAME``), the contract that evaluation and export rea
     runs/NAME/
       config.yaml        the resolved TrainConfig (YAML section + CLI overrides), absolute paths
       run.json           {"argv", "version", "git_commit", "git_dirty", "started_utc",
-                          "data", "resumes": [{"argv", "num_timesteps", "utc"}]}
+                          "data", "init_action": null or {"spec", "action", "params"},
+                          "resumes": [{"argv", "num_timesteps", "utc"}]}
       split.json         the resolved train split: [{store, key, n_frames, rate_hz, width,
                           height, K, offset}, ...] (the split index the critic saw)
       env.json           what a deployment needs to rebuild observations: {"obs_dim",
@@ -73,11 +74,13 @@ from vo_rl.rl.callbacks import CheckpointOnRollout, RewardTermsLogger, RichProgr
 from vo_rl.rl.env import EnvConfig, FrontendEnv
 from vo_rl.rl.policy import ACTIVATIONS, PrivilegedCriticPolicy
 from vo_rl.rl.vec import GroupedSubprocVecEnv
-from vo_rl.scoring.params import action_from_params
+from vo_rl.scoring.params import action_from_params, params_from_action
 from vo_rl.streams.splits import SplitConfig, TrajRef, resolve_split
 
 CHECKPOINT_RE = re.compile(r"ckpt_(\d+)_steps\.zip$")
 #: Config keys a --resume may change (they do not change what is learned).
+INIT_ACTION_EXPECTED = ("expected '' (the centre of the action space), static:NAME, "
+                        "static:FAST,PATCH,RANSAC or a `vo-rl pso` result .yaml")
 RESUMABLE_CHANGES = ("total_steps", "device", "vec_env", "workers", "torch_threads",
                      "checkpoint_every", "keep_checkpoints")
 
@@ -138,8 +141,11 @@ class PPOConfig:
                 check_range(f"{name}[{i}]", n, 1, 65536)
         check_choice("activation", self.activation, ["tanh", "relu"])
         check_range("log_std_init", self.log_std_init, -20.0, 5.0)
-        if self.init_action:
-            initial_action(self.init_action)  # an unknown preset or a missing file: one line now
+        if self.init_action and not (self.init_action.startswith("static:")
+                                     or self.init_action.endswith((".yaml", ".yml"))):
+            raise UserError(f"ppo.init_action = {self.init_action!r}: {INIT_ACTION_EXPECTED}")
+        # the setting itself is resolved when a run starts (train), not when a finished run's
+        # config.yaml is read back elsewhere, where the PSO file need not exist
 
 
 @dataclass(frozen=True)
@@ -378,8 +384,7 @@ def initial_action(spec: str) -> np.ndarray:
     elif spec.endswith((".yaml", ".yml")):
         params = load_pso_result(spec)["frontend_params"]
     else:
-        raise UserError(f"ppo.init_action = {spec!r}: expected '' (the centre of the action space), "
-                        "static:NAME, static:FAST,PATCH,RANSAC or a `vo-rl pso` result .yaml")
+        raise UserError(f"ppo.init_action = {spec!r}: {INIT_ACTION_EXPECTED}")
     return action_from_params(params)
 
 
@@ -415,9 +420,14 @@ def _prepare_run_dir(out: Path, cfg: TrainConfig, resume: bool, argv: Sequence[s
     out.mkdir(parents=True, exist_ok=True)
     commit, dirty = git_version()
 
+    start = None
+    if cfg.ppo.init_action:  # what the policy started as, readable where the PSO file is not
+        action = initial_action(cfg.ppo.init_action)
+        start = {"spec": cfg.ppo.init_action, "action": action.tolist(),
+                 "params": dataclasses.asdict(params_from_action(action))}
     _write_json(out / "run.json", {"argv": list(argv), "version": f"vo-adapt {__version__}",
                                    "git_commit": commit, "git_dirty": dirty, "started_utc": _utc(),
-                                   "data": list(stores), "resumes": []})
+                                   "data": list(stores), "init_action": start, "resumes": []})
     return False
 
 
@@ -455,6 +465,8 @@ def _train(stores: Sequence[str], cfg: TrainConfig, out: Path, *, resume: bool, 
     if cfg.ppo.init_action.endswith((".yaml", ".yml")) and not cfg.ppo.init_action.startswith("static:"):
         cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(
             cfg.ppo, init_action=str(Path(cfg.ppo.init_action).resolve())))
+    if cfg.ppo.init_action and not resume:
+        initial_action(cfg.ppo.init_action)  # an unknown preset or a missing file: one line, before any work
     stores = vstore.canonical_urls(stores)
     refs = resolve_split(stores, cfg.splits, "train", cfg.env.loader.schedule.regimes)
     if _prepare_run_dir(out, cfg, resume, argv, stores):

@@ -74,8 +74,8 @@ def test_tiny_training_run_end_to_end(fixture_store, encoder_dir, tmp_path):
     cfg_path = _tiny_config(tmp_path)
     run = tmp_path / "runs" / "tiny"
     proc = _run_cli(["train", "--data", fixture_store, "--config", str(cfg_path), "--section", "tiny",
-                     "--out", str(run), "--total-steps", "256", "--encoder", encoder_dir, "--quiet"],
-                    timeout=400)
+                     "--out", str(run), "--total-steps", "256", "--encoder", encoder_dir,
+                     "--init-action", "static:30,21,1.5", "--quiet"], timeout=400)
     assert proc.returncode == 0, proc.stderr[-3000:]
     for name in ("config.yaml", "run.json", "split.json", "env.json", "model.zip", "final.json",
                  "encoder/encoder.pt", "encoder/encoder.json"):
@@ -87,6 +87,9 @@ def test_tiny_training_run_end_to_end(fixture_store, encoder_dir, tmp_path):
     meta = json.loads((run / "run.json").read_text())
     assert meta["argv"][1] == "train" and meta["version"].startswith("vo-adapt ")
     assert meta["git_commit"] is None or len(meta["git_commit"]) == 40
+    # the start, on the action grid: FAST 30, patch 21, RANSAC 1.5 -> its nearest value 3 (70/99)^2
+    assert meta["init_action"]["params"] == {"fast_threshold": 30, "patch_size": 21,
+                                             "ransac_px": pytest.approx(3 * (70 / 99) ** 2)}
     resolved = load_train_config_from_run(run)
     assert resolved.n_envs == 2 and resolved.ppo.n_steps == 64 and resolved.vec_env == "subproc"
     model, env_json = load_run(run)
@@ -255,3 +258,20 @@ def test_output_paths_are_checked_before_any_work(tmp_path, encoder_dir):
                 train(["/nonexistent.zarr"], cfg, ro / "run", progress=False)
     finally:
         ro.chmod(0o700)
+
+
+def test_init_action_is_checked_when_a_run_starts_not_when_its_config_is_read(tmp_path, fixture_store,
+                                                                             encoder_dir):
+    """A misspelt spec is refused when the config loads; a missing PSO file when training starts
+    (one line, nothing written); a finished run's config.yaml naming a PSO file that is gone still
+    loads (evaluate and export read it on other machines)."""
+    from vo_rl.rl.train import train
+
+    with pytest.raises(UserError, match="init_action = 'openvins'.*static:NAME"):
+        load_train_config(CONFIG, overrides={"ppo": {"init_action": "openvins"}})
+    gone = str(tmp_path / "gone" / "pso_s3.yaml")
+    cfg = load_train_config(CONFIG, overrides={"encoder": encoder_dir, "ppo": {"init_action": gone}})
+    assert cfg.ppo.init_action == gone
+    with pytest.raises(UserError, match="pso_s3.yaml: file not found"):
+        train([fixture_store], cfg, tmp_path / "run", progress=False)
+    assert not (tmp_path / "run" / "config.yaml").exists()

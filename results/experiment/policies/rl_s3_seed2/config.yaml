@@ -83,4 +83,5 @@ ppo:
   - 256
   - 256
   activation: tanh
-  log_std_init: 0.0
+  log_std_init: -1.0
+  init_action: /work/exp/results/experiment/pso_s3.yaml
