@@ -266,9 +266,13 @@ def _masked(flow: np.ndarray, mask: np.ndarray | None, sign: float) -> tuple[np.
     return out, ok
 
 
-def _padded(ok_u8: np.ndarray) -> np.ndarray:
-    """A validity mask with a border of zeros (what the compiled inversion check reads)."""
-    return cv2.copyMakeBorder(ok_u8, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+def _padded(ok_u8: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """What the compiled inversion check reads: the validity mask with a border of zeros
+    (H+2,W+2) and whether each of its 2x2 bilinear cells is all valid (H+1,W+1), uint8."""
+    pad = cv2.copyMakeBorder(ok_u8, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+    cells = np.empty((pad.shape[0] - 1, pad.shape[1] - 1), np.uint8)
+    kernels.valid_cells(pad, cells)
+    return pad, cells
 
 
 def invert_flow(flow_px: np.ndarray, valid: np.ndarray, iterations: int = 5,
@@ -280,7 +284,8 @@ def invert_flow(flow_px: np.ndarray, valid: np.ndarray, iterations: int = 5,
     shrinks by the flow's gradient, about 0.1 for camera motion, per iteration). A pixel is valid
     where the iteration converged to within ``tol_px``, its source ``q - g`` lies inside the
     image, and every flow sample around the source with non-zero bilinear weight is valid (no
-    mixing across masked pixels; compiled check, :func:`vo_data.blur_kernels.inversion_valid`).
+    mixing across masked pixels; the compiled check of :func:`vo_data.blur_kernels.combine_halves`
+    with the backward half alone).
     Disoccluded pixels of b have no source and come out invalid.
 
     Args:
@@ -295,8 +300,11 @@ def invert_flow(flow_px: np.ndarray, valid: np.ndarray, iterations: int = 5,
     ok = np.ascontiguousarray(valid, dtype=np.uint8)
     neg_f = cv2.copyTo(-np.ascontiguousarray(flow_px, dtype=np.float32), ok)  # 0 where invalid
     neg_g, neg_f_src = _fixed_point(neg_f, iterations)
-    good = np.empty(valid.shape, np.bool_)
-    kernels.inversion_valid(neg_g, neg_f_src, _padded(ok), float(tol_px), good)
+    none2, none1 = np.zeros((1, 1, 2), np.float32), np.zeros((1, 1), np.uint8)
+    invalid = np.empty(ok.shape, np.uint8)
+    kernels.combine_halves(none2, none1, False, False, neg_g, neg_f_src, *_padded(ok), True, float(tol_px), 1.0,
+                           np.empty(flow_px.shape, np.float32), invalid)
+    good = invalid == 0
     return -neg_g, good
 
 
@@ -318,16 +326,17 @@ def fill_invalid(motion_px: np.ndarray, valid: np.ndarray) -> np.ndarray:
         return motion_px
     if not valid.any():
         return np.zeros_like(motion_px)
-    invalid = (~valid).view(np.uint8)
+    out = motion_px.copy()
+    _fill_labelled(out, (~valid).view(np.uint8))
+    return out
+
+
+def _fill_labelled(motion: np.ndarray, invalid: np.ndarray) -> None:
+    """:func:`fill_invalid` in place, given (H,W) uint8 ``invalid`` (1 where invalid) with at
+    least one valid pixel: chamfer labels, then a compiled gather."""
     _, labels = cv2.distanceTransformWithLabels(invalid, cv2.DIST_L2, cv2.DIST_MASK_5,
                                                 labelType=cv2.DIST_LABEL_PIXEL)
-    # DIST_LABEL_PIXEL numbers the zero (valid) pixels 1, 2, ... in raster order
-    sources = np.flatnonzero(valid.reshape(-1))
-    out = motion_px.copy()
-    flat = out.reshape(-1, 2)
-    holes = np.flatnonzero(invalid.reshape(-1))
-    flat[holes] = motion_px.reshape(-1, 2)[sources[labels.reshape(-1)[holes] - 1]]
-    return out
+    kernels.fill_from_labels(motion, invalid, labels)
 
 
 def exposure_motion(flow_prev: np.ndarray | None, flow_next: np.ndarray | None,
@@ -369,16 +378,23 @@ def exposure_motion(flow_prev: np.ndarray | None, flow_next: np.ndarray | None,
     if exposure_s == 0:
         return np.zeros((h, w, 2), np.float32)
 
-    fwd, ok_fwd = _masked(flow_next, mask_next, 1.0) if flow_next is not None else (None, None)
+    none2, none1 = np.zeros((1, 1, 2), np.float32), np.zeros((1, 1), np.uint8)
     if flow_prev is not None:
         neg_prev, ok_prev = _masked(flow_prev, mask_prev, -1.0)
         neg_g, neg_f_src = _fixed_point(neg_prev, INVERT_ITERATIONS)
+        ok_pad, cells = _padded(ok_prev)
+    else:
+        neg_g = neg_f_src = none2
+        ok_pad = cells = none1
+    fwd = none2 if flow_next is None else np.ascontiguousarray(flow_next, dtype=np.float32)
+    mask = none1 if mask_next is None else np.ascontiguousarray(mask_next, dtype=np.uint8)
     motion = np.empty((h, w, 2), np.float32)
-    valid = np.empty((h, w), np.bool_)
-    empty2, empty1 = np.zeros((1, 1, 2), np.float32), np.zeros((1, 1), np.uint8)
-    kernels.combine_halves(empty2 if fwd is None else fwd, empty1 if fwd is None else ok_fwd,
-                           fwd is not None, empty2 if flow_prev is None else neg_g,
-                           empty2 if flow_prev is None else neg_f_src,
-                           empty1 if flow_prev is None else _padded(ok_prev), flow_prev is not None,
-                           INVERT_TOL_PX, float(exposure_s * rate_hz), motion, valid)
-    return fill_invalid(motion, valid)
+    invalid = np.empty((h, w), np.uint8)
+    bad = kernels.combine_halves(fwd, mask, mask_next is not None, flow_next is not None, neg_g, neg_f_src,
+                                 ok_pad, cells, flow_prev is not None, INVERT_TOL_PX,
+                                 float(exposure_s * rate_hz), motion, invalid)
+    if bad == h * w:
+        return np.zeros((h, w, 2), np.float32)
+    if bad:
+        _fill_labelled(motion, invalid)
+    return motion

@@ -65,64 +65,99 @@ def masked_flow(flow, mask, has_mask, sign, out, ok):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _inversion_ok(neg_g, neg_f_src, ok_pad, v, u, tol, h, w):
-    """Whether the inverted flow at (u, v) holds: the residual ``f(q - g) - g`` within ``tol``, the
-    source ``q - g`` inside the image, every bilinear neighbour of it with non-zero weight valid.
-
-    ``neg_g`` is -g, ``neg_f_src`` -f sampled at q - g (both (H,W,2)); ``ok_pad`` (H+2,W+2) uint8
-    the flow's validity with a border of zeros (outside the image counts as invalid).
-    """
-    ngx = np.float64(neg_g[v, u, 0])
-    ngy = np.float64(neg_g[v, u, 1])
-    rx = ngx - neg_f_src[v, u, 0]
-    ry = ngy - neg_f_src[v, u, 1]
-    sx = u + ngx
-    sy = v + ngy
-    inside = (sx >= -0.5) & (sx <= w - 0.5) & (sy >= -0.5) & (sy <= h - 0.5)
-    # padded coordinates of the bilinear cell, clamped so that any source indexes in range
-    # (branch-free; an outside source is invalid whatever the support)
-    px = min(max(sx + 1.0, 0.0), np.float64(w))
-    py = min(max(sy + 1.0, 0.0), np.float64(h))
-    x0 = int(px)
-    y0 = int(py)
-    a = px - x0
-    b = py - y0
-    support = ((1.0 - a) * (1.0 - b) * ok_pad[y0, x0] + a * (1.0 - b) * ok_pad[y0, x0 + 1]
-               + (1.0 - a) * b * ok_pad[y0 + 1, x0] + a * b * ok_pad[y0 + 1, x0 + 1])
-    return inside & (support >= 1.0 - 1e-4) & (rx * rx + ry * ry <= tol * tol)
+def valid_cells(ok_pad, cells_out):
+    """cells_out[y, x] (H+1,W+1) = 1 where the 2x2 block of ``ok_pad`` at (y, x) is all valid."""
+    hh, ww = cells_out.shape
+    for y in range(hh):
+        for x in range(ww):
+            cells_out[y, x] = ok_pad[y, x] & ok_pad[y, x + 1] & ok_pad[y + 1, x] & ok_pad[y + 1, x + 1]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def inversion_valid(neg_g, neg_f_src, ok_pad, tol, valid_out):
-    """:func:`_inversion_ok` for every pixel: valid_out (H,W) bool."""
-    h, w = valid_out.shape
-    for v in range(h):
-        for u in range(w):
-            valid_out[v, u] = _inversion_ok(neg_g, neg_f_src, ok_pad, v, u, tol, h, w)
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def combine_halves(fwd, ok_fwd, has_fwd, neg_g, neg_f_src, ok_pad, has_bwd, tol, scale,
-                   motion_out, valid_out):
+def combine_halves(flow_next, mask_next, has_mask, has_fwd, neg_g, neg_f_src, ok_pad, cells, has_bwd, tol,
+                   scale, motion_out, invalid_out):
     """Motion over the exposure from the two halves: the mean of the valid ones times ``scale``.
 
-    Forward half ``fwd`` (flow i -> i+1, 0 where invalid, validity ``ok_fwd``); backward half the
-    inverted flow i-1 -> i, given as ``neg_g`` = -g with ``neg_f_src`` (see
-    :func:`_inversion_ok`, which decides its validity). Pixels with neither valid get motion 0
-    and ``valid_out`` False (the caller fills them).
+    Forward half ``flow_next`` (flow i -> i+1; valid where finite and, with ``has_mask``,
+    ``mask_next`` 0). Backward half the inverted flow i-1 -> i, given as ``neg_g`` = -g and
+    ``neg_f_src`` = -f sampled at q - g (both (H,W,2)); valid where the residual ``f(q - g) - g``
+    is within ``tol``, the source ``q - g`` lies inside the image, and every bilinear neighbour of
+    it with non-zero weight is valid: ``ok_pad`` (H+2,W+2) uint8 is the flow's validity with a
+    border of zeros (outside the image counts as invalid), ``cells`` (:func:`valid_cells`) says
+    which bilinear cells are valid throughout, so the weights are only needed at the others.
+    Pixels with neither half valid get motion 0 and ``invalid_out`` 1 (the caller fills them);
+    returns their count.
+
+    The check is written out here rather than in a helper: numba compiles the loop about 4x
+    slower with it behind a call (measured: 11.7 vs 3.1 ms at 640 px).
     """
-    h, w = valid_out.shape
+    h, w = invalid_out.shape
+    bad = 0
     for v in range(h):
         for u in range(w):
-            f_ok = has_fwd and ok_fwd[v, u] != 0
-            b_ok = has_bwd and _inversion_ok(neg_g, neg_f_src, ok_pad, v, u, tol, h, w)
-            n = (1 if f_ok else 0) + (1 if b_ok else 0)
-            tx = (np.float64(fwd[v, u, 0]) if f_ok else 0.0) - (np.float64(neg_g[v, u, 0]) if b_ok else 0.0)
-            ty = (np.float64(fwd[v, u, 1]) if f_ok else 0.0) - (np.float64(neg_g[v, u, 1]) if b_ok else 0.0)
-            k = scale / n if n > 0 else 0.0
+            tx = 0.0
+            ty = 0.0
+            n = 0
+            if has_fwd:
+                fx = np.float64(flow_next[v, u, 0])
+                fy = np.float64(flow_next[v, u, 1])
+                s = fx + fy
+                if (s - s == 0.0) & ((not has_mask) or mask_next[v, u] == 0):  # finite, unmasked
+                    tx += fx
+                    ty += fy
+                    n += 1
+            if has_bwd:
+                ngx = np.float64(neg_g[v, u, 0])
+                ngy = np.float64(neg_g[v, u, 1])
+                rx = ngx - neg_f_src[v, u, 0]
+                ry = ngy - neg_f_src[v, u, 1]
+                sx = u + ngx
+                sy = v + ngy
+                ok = ((sx >= -0.5) & (sx <= w - 0.5) & (sy >= -0.5) & (sy <= h - 0.5)
+                      & (rx * rx + ry * ry <= tol * tol))
+                if ok:
+                    # padded coordinates of the bilinear cell, clamped so that any source
+                    # indexes in range
+                    px = min(max(sx + 1.0, 0.0), np.float64(w))
+                    py = min(max(sy + 1.0, 0.0), np.float64(h))
+                    x0 = int(px)
+                    y0 = int(py)
+                    if cells[y0, x0] == 0:
+                        a = px - x0
+                        b = py - y0
+                        support = ((1.0 - a) * (1.0 - b) * ok_pad[y0, x0] + a * (1.0 - b) * ok_pad[y0, x0 + 1]
+                                   + (1.0 - a) * b * ok_pad[y0 + 1, x0] + a * b * ok_pad[y0 + 1, x0 + 1])
+                        ok = support >= 1.0 - 1e-4
+                if ok:
+                    tx -= ngx
+                    ty -= ngy
+                    n += 1
+            k = scale if n == 1 else 0.5 * scale
             motion_out[v, u, 0] = tx * k
             motion_out[v, u, 1] = ty * k
-            valid_out[v, u] = n > 0
+            invalid_out[v, u] = 1 if n == 0 else 0
+            bad += 1 if n == 0 else 0
+    return bad
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def fill_from_labels(motion, invalid, labels):
+    """Give each invalid pixel (``invalid`` 1) the motion of the valid pixel its label names, in
+    place: ``labels`` from ``cv2.distanceTransformWithLabels(invalid, ..., DIST_LABEL_PIXEL)``,
+    which numbers the valid (zero) pixels 1, 2, ... in raster order."""
+    h, w = invalid.shape
+    sources = np.empty(h * w, np.int64)
+    n = 0
+    for p in range(h * w):
+        if invalid.flat[p] == 0:
+            sources[n] = p
+            n += 1
+    for v in range(h):
+        for u in range(w):
+            if invalid[v, u] != 0:
+                p = sources[labels[v, u] - 1]
+                motion[v, u, 0] = motion[p // w, p % w, 0]
+                motion[v, u, 1] = motion[p // w, p % w, 1]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")

@@ -220,3 +220,77 @@ def test_fill_invalid_uses_nearest_valid_pixel():
     filled = fill_invalid(garbage, valid)
     np.testing.assert_array_equal(filled[:, :3], motion[:, :3])   # nearest is column 0
     np.testing.assert_array_equal(filled[:, 4:], motion[:, 4:])   # nearest is column 6
+
+
+def _numpy_exposure_motion(flow_prev, flow_next, mask_prev, mask_next, scale, tol=0.25):
+    """exposure_motion written with whole-image numpy: the backward half's one fixed-point step
+    and its residual look-up as bilinear samples (scipy, exact positions), the validity test
+    (residual, source inside, every bilinear neighbour with non-zero weight valid) with explicit
+    weights, the mean of the valid halves; no fill. Returns (motion, valid)."""
+    from scipy.ndimage import map_coordinates
+
+    h, w = flow_next.shape[:2]
+    ok_next = np.isfinite(flow_next).all(-1) & (mask_next == 0)
+    ok_prev = np.isfinite(flow_prev).all(-1) & (mask_prev == 0)
+    neg_f = np.where(ok_prev[..., None], -flow_prev.astype(np.float64), 0.0)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+
+    def sample(field, gx, gy):
+        coords = [np.clip(yy + gy, 0, h - 1), np.clip(xx + gx, 0, w - 1)]  # border replicated
+        return np.stack([map_coordinates(field[..., c], coords, order=1) for c in (0, 1)], -1)
+
+    g = sample(neg_f, neg_f[..., 0], neg_f[..., 1])  # -g after one step
+    f_src = sample(neg_f, g[..., 0], g[..., 1])
+    sx, sy = xx + g[..., 0], yy + g[..., 1]
+    inside = (sx >= -0.5) & (sx <= w - 0.5) & (sy >= -0.5) & (sy <= h - 0.5)
+    converged = ((g - f_src) ** 2).sum(-1) <= tol ** 2
+    pad = np.pad(ok_prev, 1).astype(np.float64)
+    px, py = np.clip(sx + 1, 0, w), np.clip(sy + 1, 0, h)
+    x0, y0 = px.astype(int), py.astype(int)
+    a, b = px - x0, py - y0
+    x1, y1 = np.minimum(x0 + 1, w + 1), np.minimum(y0 + 1, h + 1)
+    support = ((1 - a) * (1 - b) * pad[y0, x0] + a * (1 - b) * pad[y0, x1] + (1 - a) * b * pad[y1, x0]
+               + a * b * pad[y1, x1])
+    ok_bwd = inside & converged & (support >= 1 - 1e-4)
+    n = ok_next.astype(int) + ok_bwd
+    total = np.where(ok_next[..., None], flow_next, 0.0) - np.where(ok_bwd[..., None], g, 0.0)
+    return total * (scale / np.maximum(n, 1))[..., None], n > 0
+
+
+def test_exposure_motion_matches_a_whole_image_numpy_computation():
+    # Smooth rotating + zooming flows with masked blocks, NaNs and an out-of-view strip: the
+    # compiled pass (with its all-valid-cell shortcut) against explicit weights everywhere. The
+    # look-ups differ by OpenCV's 1/32 px sample positions, so the motion agrees to within
+    # the flow's gradient x 1/32 px x scale, and validity everywhere but where a residual or
+    # position lies within that of a threshold.
+    h, w = 90, 110
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    rng = np.random.default_rng(4)
+    prev = np.stack([0.08 * (xx - 55) - 0.05 * (yy - 45) + 3.0, 0.05 * (xx - 55) + 0.08 * (yy - 45)], -1)
+    nxt = prev * 1.1 + 0.5
+    mask_prev, mask_next = np.zeros((h, w), np.uint8), np.zeros((h, w), np.uint8)
+    mask_prev[30:45, 20:40] = 1
+    mask_prev[:, :4] = 100
+    mask_next[60:80, 70:95] = 10
+    mask_next[50:70, 10:30] = 1  # overlaps nothing of prev's holes: some pixels keep one half only
+    mask_prev[55:65, 15:25] = 1  # ... and some have neither
+    nxt[rng.integers(0, h, 20), rng.integers(0, w, 20)] = np.nan
+    scale = 0.125
+    motion = exposure_motion(prev.astype(np.float32), nxt.astype(np.float32), mask_prev, mask_next,
+                             0.0125, 10.0)
+    ref, valid = _numpy_exposure_motion(prev, nxt, mask_prev, mask_next, scale)
+    gradient = 0.13 * 1.1  # largest flow gradient, px per px
+    err = np.abs(motion - ref).max(-1)
+    agree = err <= gradient * (1 / 32) * scale + 1e-5
+    assert agree[valid].mean() > 0.995, np.sort(err[valid])[-10:]
+    assert (~valid).sum() > 100  # the neither-valid block is there
+    # every filled pixel takes the motion of a valid pixel, within 2 % of the nearest's distance
+    # (chamfer, not Euclidean)
+    from scipy.ndimage import distance_transform_edt
+
+    dist = distance_transform_edt(~valid)
+    vy, vx = np.nonzero(valid)
+    for y, x in zip(*np.nonzero(~valid)):
+        match = (motion[vy, vx] == motion[y, x]).all(-1)
+        d = np.hypot(vy[match] - y, vx[match] - x)
+        assert d.size and d.min() <= 1.02 * dist[y, x] + 1e-6, (y, x)
