@@ -161,11 +161,19 @@ def fill_from_labels(motion, invalid, labels):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def gamma_noise(image_u8, z, sigma, decode_lut, thresholds, table, out_u8):
-    """``encode(clip(decode(I) + sigma z, 0, 1))`` per pixel: 8-bit in, standard normals ``z``
-    (float32, same shape) in, 8-bit out."""
-    h, w = image_u8.shape
-    for v in range(h):
-        for u in range(w):
-            x = np.float64(decode_lut[image_u8[v, u]]) + sigma * np.float64(z[v, u])
-            out_u8[v, u] = encode(x, thresholds, table)
+def gamma_noise(image_u8, bits, z_table, sigma, decode_lut, thresholds, table, out_u8):
+    """``encode(clip(decode(I) + sigma z, 0, 1))`` per pixel: 8-bit in, 8-bit out (both flat).
+
+    ``z`` of pixel p is ``z_table[(bits[p // 4] >> 16 (p % 4)) & 0xFFFF]``: four 16-bit indices
+    per 64-bit word of ``bits`` (uint64, at least ``ceil(n / 4)``), lowest bits first; ``z_table``
+    (65536,) float32 the standard normal's quantiles (:func:`vo_data.noise.normal_table`).
+    """
+    n = image_u8.size
+    mask16 = np.uint64(0xFFFF)
+    shift16 = np.uint64(16)
+    for j in range((n + 3) // 4):
+        word = bits[j]
+        for p in range(4 * j, min(4 * j + 4, n)):
+            x = np.float64(decode_lut[image_u8[p]]) + sigma * np.float64(z_table[word & mask16])
+            out_u8[p] = encode(x, thresholds, table)
+            word = word >> shift16

@@ -1,18 +1,30 @@
 """Gamma-domain sensor noise: additive Gaussian noise on linear intensity, and its seeding.
 
 numpy and one compiled pass (:mod:`vo_data.blur_kernels`), no I/O. The model (seed paper, "Sensor Noise"): for a noise-free image ``I`` in [0, 1],
-``I_noisy = clip(I**gamma + eps, 0, 1)**(1/gamma)`` with ``eps ~ N(0, sigma**2)``, gamma 2.2 and
-sigma 0.0125 by default. Sample, then apply: :func:`sample_eps` draws ``eps`` from an explicit
-generator, :func:`apply_gamma_noise` is deterministic given it. :func:`frame_rng` makes the noise
-of a frame depend only on (seed, trajectory key, frame index), so any worker order gives the same
-bytes.
+``I_noisy = clip(I**gamma + eps, 0, 1)**(1/gamma)`` with ``eps = sigma z``, ``z`` standard
+normal, gamma 2.2 and sigma 0.0125 by default. Sample, then apply: :func:`sample_eps` draws
+``eps`` from an explicit generator, :func:`apply_gamma_noise` is deterministic given it.
+:func:`frame_rng` makes the noise of a frame depend only on (seed, trajectory key, frame index),
+so any worker order gives the same bytes.
+
+The normals come by inverse CDF from 16 uniform random bits per pixel (:func:`standard_normals`):
+``z = Q[k]``, ``k`` uniform in 0..65535 from the generator's raw 64-bit output (four per word),
+``Q`` the standard normal's quantiles at ``(k + 1/2) / 65536`` rescaled to unit variance
+(:func:`normal_table`). That is a normal quantised to 1/65536 of probability and truncated at
++-4.33 (mean 0, std 1 exactly; a true normal exceeds 4.33 once in 67,000 draws), so ``eps`` has
+std ``sigma``. It costs a 64-bit draw per four pixels (0.2 ms per 640 px frame) and a table
+look-up in the compiled pass, where numpy's float32 ``standard_normal`` took 4.7-5.1 ms
+(augment_version 3; before, ``standard_normal``). The raw output of numpy's bit generators is
+fixed for a seed across numpy versions (its distributions' streams are not promised to be).
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 
 import numpy as np
+from scipy.special import ndtri
 
 from vo_data import blur_kernels
 from vo_data.blur import encode_tables, linear_lut
@@ -35,10 +47,41 @@ def frame_rng(seed: int, traj_key: str, frame_index: int) -> np.random.Generator
                                                          int(frame_index)]))
 
 
+#: Bits of each pixel's uniform index into :func:`normal_table`.
+NORMAL_BITS = 16
+
+
+@functools.lru_cache(maxsize=1)
+def normal_table() -> np.ndarray:
+    """The inverse-CDF table of :func:`standard_normals`: (65536,) float32, read-only; entry k is
+    the standard normal's quantile at ``(k + 1/2) / 65536``, the whole table rescaled so that its
+    values (each equally likely) have mean 0 and variance 1."""
+    q = ndtri((np.arange(2 ** NORMAL_BITS, dtype=np.float64) + 0.5) / 2 ** NORMAL_BITS)
+    q -= q.mean()  # 0 up to rounding: the quantiles are symmetric
+    table = (q / np.sqrt(np.mean(q * q))).astype(np.float32)
+    table.flags.writeable = False
+    return table
+
+
+def _uniform_bits(n: int, rng: np.random.Generator) -> np.ndarray:
+    """ceil(n / 4) raw 64-bit words from ``rng``'s bit generator: 16 bits for each of n values."""
+    return rng.bit_generator.random_raw(max(1, -(-n // 4)))
+
+
+def standard_normals(shape: tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
+    """Standard normals for ``shape``, float32, from 16 uniform bits each (module docstring):
+    value i (raster order) is ``normal_table()[k_i]``, ``k_i`` bits 16 (i % 4) .. 16 (i % 4) + 15
+    of raw word i // 4. What :func:`gamma_noise` draws, in numpy."""
+    n = int(np.prod(shape))
+    words = _uniform_bits(n, rng)
+    lanes = (words[:, None] >> (np.arange(4, dtype=np.uint64) * np.uint64(16))) & np.uint64(0xFFFF)
+    return normal_table()[lanes.reshape(-1)[:n]].reshape(shape)
+
+
 def sample_eps(shape: tuple[int, ...], sigma: float, rng: np.random.Generator) -> np.ndarray:
-    """Draw linear-intensity noise ``eps ~ N(0, sigma**2)``, ``shape`` float32."""
+    """Draw linear-intensity noise ``eps = sigma z``, ``z`` :func:`standard_normals`, ``shape`` float32."""
     expect(sigma >= 0, f"sigma = {sigma!r}; expected a value >= 0")
-    return rng.standard_normal(shape, dtype=np.float32) * np.float32(sigma)
+    return standard_normals(shape, rng) * np.float32(sigma)
 
 
 def apply_gamma_noise(image01: np.ndarray, eps: np.ndarray, gamma: float = DEFAULT_GAMMA) -> np.ndarray:
@@ -62,8 +105,9 @@ def gamma_noise(image_u8: np.ndarray, sigma: float = DEFAULT_SIGMA, gamma: float
 
     Returns:
         Same shape, uint8: the nearest 8-bit code of ``clip(decode(I) + sigma z, 0, 1)``, with ``z``
-        the generator's ``standard_normal`` draw of the image's shape (float32), so the model of
-        :func:`apply_gamma_noise` with ``eps = sigma z``. Exactly ``image_u8`` when ``sigma == 0``.
+        :func:`standard_normals` of the image's shape from ``rng`` (drawn inside the compiled
+        pass from the same bits), so the model of :func:`apply_gamma_noise` with ``eps = sigma z``.
+        Exactly ``image_u8`` when ``sigma == 0``.
     """
     expect(image_u8.dtype == np.uint8, f"image: dtype {image_u8.dtype}; expected uint8")
     expect(sigma >= 0, f"sigma = {sigma!r}; expected a value >= 0")
@@ -71,11 +115,11 @@ def gamma_noise(image_u8: np.ndarray, sigma: float = DEFAULT_SIGMA, gamma: float
     if sigma == 0:
         return image_u8.copy()
     expect(rng is not None, "gamma_noise: sigma > 0 needs an rng (numpy.random.Generator)")
-    z = rng.standard_normal(image_u8.shape, dtype=np.float32)
     image = np.ascontiguousarray(image_u8)
     out = np.empty_like(image)
     thresholds, table = encode_tables(float(gamma))
-    # one compiled pass: decode (table), add sigma * z, clip, exact 8-bit encode
-    blur_kernels.gamma_noise(image.reshape(image.shape[0], -1), z.reshape(image.shape[0], -1), float(sigma),
-                             linear_lut(float(gamma)), thresholds, table, out.reshape(image.shape[0], -1))
+    # one compiled pass: the normal's table look-up, decode (table), add sigma * z, clip, exact
+    # 8-bit encode
+    blur_kernels.gamma_noise(image.reshape(-1), _uniform_bits(image.size, rng), normal_table(), float(sigma),
+                             linear_lut(float(gamma)), thresholds, table, out.reshape(-1))
     return out

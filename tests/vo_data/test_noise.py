@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from vo_data.errors import UserError
-from vo_data.noise import apply_gamma_noise, frame_rng, gamma_noise, sample_eps, stable_hash
+from vo_data.noise import (apply_gamma_noise, frame_rng, gamma_noise, normal_table, sample_eps, stable_hash,
+                           standard_normals)
 
 SIGMA, GAMMA = 0.0125, 2.2
 
@@ -81,3 +82,36 @@ def test_bad_parameters_raise_user_errors():
         gamma_noise(img, SIGMA, 0.0, np.random.default_rng(0))
     with pytest.raises(UserError, match="rng"):
         gamma_noise(img, SIGMA, GAMMA, None)
+
+
+def test_standard_normals_are_normal_and_seeded():
+    from scipy import stats
+
+    z32 = standard_normals((700, 900), np.random.default_rng(5))
+    assert z32.dtype == np.float32 and z32.shape == (700, 900)
+    z = z32.astype(np.float64)
+    n = z.size
+    assert abs(z.mean()) < 4 / np.sqrt(n)
+    assert z.std() == pytest.approx(1.0, rel=4 * np.sqrt(2 / n))
+    # against the normal CDF: Kolmogorov-Smirnov distance at the level of the sample size
+    assert stats.kstest(z.reshape(-1), "norm").statistic < 2.0 / np.sqrt(n)
+    assert np.abs(z).max() <= 4.4 and (np.abs(z) > 3).mean() == pytest.approx(2 * stats.norm.sf(3), rel=0.1)
+    table = normal_table().astype(np.float64)
+    assert table.size == 65536 and np.all(np.diff(table) > 0)
+    assert np.array_equal(standard_normals((7, 9), np.random.default_rng(5)),
+                          standard_normals((7, 9), np.random.default_rng(5)))
+    assert not np.array_equal(standard_normals((7, 9), np.random.default_rng(5)),
+                              standard_normals((7, 9), np.random.default_rng(6)))
+
+
+def test_compiled_noise_is_the_model_on_the_same_normals():
+    # gamma_noise's compiled pass against the model computed in float64 from standard_normals of
+    # the same generator state: decode, add sigma z, clip, round 255 * L**(1/gamma) to nearest.
+    img = np.random.default_rng(8).integers(0, 256, (123, 77), dtype=np.uint8)  # size not a multiple of 4
+    sigma = 0.05
+    out = gamma_noise(img, sigma, GAMMA, frame_rng(3, "k", 2))
+    z = standard_normals(img.shape, frame_rng(3, "k", 2)).astype(np.float64)
+    lin = np.clip((img / 255.0) ** GAMMA + sigma * z, 0.0, 1.0)
+    expected = np.rint(255.0 * lin ** (1 / GAMMA))
+    diff = np.abs(out.astype(np.float64) - expected)
+    assert diff.max() <= 1 and (diff == 0).mean() > 0.999

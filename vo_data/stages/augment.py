@@ -53,7 +53,10 @@ DONE = "augmented"
 #: Bump when anything changes the bytes a stream gets for the same parameters.
 #: 2: blur of the grey frame (was: of each RGB channel), exact 8-bit encode, compiled flow
 #: inversion check, 2 fixed-point iterations (was 5), chamfer nearest fill, default bilinear taps.
-AUGMENT_VERSION = 2
+#: 3: the noise's standard normals by inverse CDF from 16 raw bits of the frame's generator
+#: (was numpy's ``standard_normal``; :mod:`vo_data.noise`): ``blur_noise`` bytes change, same
+#: model and sigma; ``nominal`` and ``blur`` bytes are those of version 2.
+AUGMENT_VERSION = 3
 GRAY_CONVERSION = "cv2.COLOR_RGB2GRAY"
 #: Tap interpolation name -> OpenCV flag.
 INTERPOLATIONS = {"linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC}
