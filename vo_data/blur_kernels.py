@@ -18,8 +18,10 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-#: bins of the encode table over [0, 1] (see :func:`encode`)
-ENCODE_BINS = 4096
+#: bins of the encode table over [0, 1] (see :func:`encode`); 65536 (a 128 KiB table) rather than
+#: 4096: every code from 2 up spans more than a bin, so the step past a threshold is at most
+#: one compare almost everywhere (encode 1.0 -> 0.7 ms per 640 px frame, the same codes)
+ENCODE_BINS = 65536
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
