@@ -220,8 +220,8 @@ def kernels(args) -> None:
     t_noise = _timed(lambda: gamma_noise(blurred, 0.0125, 2.2, frame_rng(0, "bench", 0)), args.repeats)
     normal = _timed(lambda: np.random.default_rng(0).standard_normal(grey.shape, dtype=np.float32),
                     args.repeats)
-    print(f"noise grey: {t_noise:6.2f} ms/frame = {t_noise / normal:4.2f} x drawing the normals "
-          f"alone ({normal:.2f} ms)")
+    print(f"noise grey: {t_noise:6.2f} ms/frame = {t_noise / normal:4.2f} x drawing numpy's float32 "
+          f"standard normals alone ({normal:.2f} ms; the pass draws its own from 16 raw bits per pixel)")
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
