@@ -5,7 +5,13 @@ Why hand-written: the steps around OpenCV's ``remap`` calls cost more than the c
 encoding by ``pow`` and rounding is a transcendental per pixel: :func:`encode` gets the exact
 nearest 8-bit code from a table and one or two comparisons. The flow inversion's validity test
 (residual, source inside, bilinear support) and the combination of the two halves of the
-exposure motion were a dozen full-image OpenCV/numpy passes; here they are one pass.
+exposure motion were a dozen full-image OpenCV/numpy passes; here they are one pass, which also
+reads the forward flow and its mask directly. The nearest-valid fill's gather (numpy fancy
+indexing, 1.8 ms at 640 px) is one pass too (0.5 ms), and the noise pass draws its own standard
+normals from raw random bits through a table (numpy's ``standard_normal`` alone took 5 ms).
+The bilinear look-ups themselves stay with OpenCV: written here (exact positions, float64) the
+fixed-point step and residual look-up took 9 ms per 640 px frame against 3.8 ms for
+``cv2.remap``'s vectorised code, and a cubic tap loop 56 ms against 18 ms.
 
 Single-threaded and ``nogil`` on purpose: the stages run in parallel over trajectories (one
 process per worker), and a writer thread compresses the previous block while these run.
