@@ -244,11 +244,21 @@ def _build(group, task: AugmentTask, todo: list[Regime], progress: Callable[[int
                                  chunk_frames=chunk) for r in todo}
     need_flow = any(r.needs_blur for r in todo)
 
-    def read(start: int, stop: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-        """The block's rgb and the flows i-1 and i of each of its frames (first flow index)."""
+    def read(start: int, stop: int, carry: tuple[np.ndarray, np.ndarray] | None
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        """The block's rgb and the flows i-1 and i of each of its frames (first flow index).
+
+        ``carry``: flow ``start - 1`` and its mask, the previous block's last ones, so that the
+        flow chunk they lie in is not decoded a second time (the blocks are the rgb chunks, so
+        flow ``start - 1`` is in the chunk before: reading it again decoded each flow chunk twice).
+        """
         f0, f1 = max(start - 1, 0), min(stop, t - 1)
         if need_flow and f1 > f0:
-            flows, masks = store.read_frames(flow_arr, f0, f1), store.read_frames(mask_arr, f0, f1)
+            if carry is not None and f0 == start - 1:
+                flows = np.concatenate([carry[0][None], store.read_frames(flow_arr, start, f1)])
+                masks = np.concatenate([carry[1][None], store.read_frames(mask_arr, start, f1)])
+            else:
+                flows, masks = store.read_frames(flow_arr, f0, f1), store.read_frames(mask_arr, f0, f1)
         else:
             flows, masks = np.zeros((0, h, w, 2), np.float32), np.zeros((0, h, w), np.uint8)
         return store.read_frames(rgb_arr, start, stop), flows, masks, f0
@@ -261,10 +271,12 @@ def _build(group, task: AugmentTask, todo: list[Regime], progress: Callable[[int
     ranges = list(store.iter_chunk_ranges(t, chunk))
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="augment-read") as reader, \
             BlockWriter("augment-write", progress) as writer:
-        ahead = reader.submit(read, *ranges[0]) if ranges else None
+        ahead = reader.submit(read, *ranges[0], None) if ranges else None
         for k, (start, stop) in enumerate(ranges):
             rgb, flows, masks, f0 = ahead.result()
-            ahead = reader.submit(read, *ranges[k + 1]) if k + 1 < len(ranges) else None
+            # the next block's frame `stop` needs flow stop - 1, the last one read here
+            carry = (flows[-1], masks[-1]) if len(flows) and f0 + len(flows) == stop else None
+            ahead = reader.submit(read, *ranges[k + 1], carry) if k + 1 < len(ranges) else None
             block = augment_frames(rgb, flows, masks, f0, range(start, stop), t, rate_hz, task.key, block_cfg)
             writer.submit(write, start, block)
     for r in todo:
