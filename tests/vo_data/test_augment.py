@@ -201,6 +201,34 @@ def test_memory_is_bounded_by_a_block_not_the_trajectory(tmp_path):
     assert long - short < whole / 8 and long < whole / 4, (short, long)
 
 
+def test_each_flow_chunk_is_read_once(tmp_path, monkeypatch):
+    # Blocks are the rgb chunks and frame i needs flow i-1: the previous block's last flow is
+    # handed on rather than its chunk decoded again. Every flow frame is read exactly once, and
+    # the streams are those of blocks reading their flows afresh (one block: the whole trajectory).
+    url = make_store(tmp_path / "s.zarr", frames=11, chunk_frames=4)
+    reads = []
+    read_frames = store.read_frames
+
+    def recording(arr, start=0, stop=None):
+        if arr.path.endswith("flow_px"):
+            reads.append((start, stop))
+        return read_frames(arr, start, stop)
+
+    monkeypatch.setattr(store, "read_frames", recording)
+    augment(url, AugmentConfig(), show_progress=False)
+    frames = [j for a, b in reads for j in range(a, b)]
+    assert sorted(frames) == list(range(10)) and len(reads) == 3, reads
+    monkeypatch.setattr(store, "read_frames", read_frames)
+    whole = make_store(tmp_path / "one.zarr", frames=11, chunk_frames=16)
+    augment(whole, AugmentConfig(), show_progress=False)
+    blocks, one = _streams(url), _streams(whole)
+    assert blocks.keys() == one.keys()
+    for key in blocks:
+        assert blocks[key].keys() == one[key].keys() == {r.value for r in Regime}
+        for regime, frames_ in blocks[key].items():
+            np.testing.assert_array_equal(frames_, one[key][regime], err_msg=regime)
+
+
 def _cli(*args: str, **kw) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "vo_data.cli", *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, **kw)
