@@ -11,6 +11,10 @@ Prints
   single-channel float32 bilinear ``cv2.remap`` with ``taps = 1 + ceil(L / 0.5 px)``, ``L`` the
   99th percentile of the frame's flow magnitude x exposure x rate, plus one noise pass (drawing the
   frame's float32 standard normals with numpy's default generator); goal <= 3x;
+- with ``--in-process``: also the stage function (``vo_data.stages.augment.augment``) over the
+  same two stores in one process per checkout, each timed as the best of ``--stage-repeat`` runs
+  after a warm-up (wall and process CPU, all threads): without the ~1.4 s of a fresh process's
+  imports, whose variance under load swamps the few hundred ms the extra frames cost;
 - with ``--scaling``: two trajectories with ``--workers 1`` and ``--workers 2``.
 
     .venv/bin/python benchmarks/bench_augment.py [--size 640] [--flow-px 48] [--repeats 10] [--scaling]
@@ -141,6 +145,14 @@ def whole_stage(args) -> None:
                   f"floor (goal <= 3x), {p.cpu_ms:6.1f} ms CPU = {p.cpu_ms / f_cpu:4.2f}x | per source frame "
                   f"(runs {p.short.wall_s:.2f} / {p.long.wall_s:.2f} s wall, {p.short.cpu_s:.2f} / "
                   f"{p.long.cpu_s:.2f} s CPU)")
+        if args.in_process:
+            for label, checkout in [("this checkout", None)] + ([(f"baseline {args.baseline}", args.baseline)]
+                                                                 if args.baseline else []):
+                p = _in_process(stores[short], stores[long], long - short, args.stage_repeat, folder, checkout)
+                print(f"{label}: augment() in-process, all three streams: {p.wall_ms:6.1f} ms wall = "
+                      f"{p.wall_ms / f_wall:4.2f}x floor, {p.cpu_ms:6.1f} ms CPU = {p.cpu_ms / f_cpu:4.2f}x | per "
+                      f"source frame (runs {p.short.wall_s:.3f} / {p.long.wall_s:.3f} s wall, "
+                      f"{p.short.cpu_s:.3f} / {p.long.cpu_s:.3f} s CPU), {st.load()}")
         if args.scaling:
             src = st.fixture_store(folder, args.scaling_frames, args.stage_size, trajectories=2)
             work = str(folder / "work_scaling.zarr")
@@ -151,7 +163,53 @@ def whole_stage(args) -> None:
                   f"{two.cpu_s:.2f} s; dask start-up included), {st.load()}")
 
 
+def _in_process(short_url: str, long_url: str, extra: int, repeat: int, folder: Path,
+                checkout: Path | None) -> st.PerItem:
+    """(long - short) / extra of the stage function, timed in a fresh process of ``checkout``."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = None if checkout is None else {**os.environ, "PYTHONPATH": str(Path(checkout).resolve())}
+    out = subprocess.run([sys.executable, __file__, "--in-process-worker", short_url, long_url, str(folder),
+                          str(repeat)], capture_output=True, text=True, check=True, env=env,
+                         cwd=None if checkout is None else str(checkout))
+    runs = json.loads(out.stdout.strip().splitlines()[-1])
+    return st.per_item(st.Run(*runs["short"]), st.Run(*runs["long"]), extra)
+
+
+def _in_process_worker(short_url: str, long_url: str, folder: str, repeat: int) -> None:
+    """Best (wall s, CPU s) of ``repeat`` augment() runs on a fresh copy of each store, after one
+    warm-up run; printed as JSON."""
+    import json
+    import shutil
+
+    from vo_data.stages.augment import augment
+
+    runs = {}
+    for name, src in (("short", short_url), ("long", long_url)):
+        work = str(Path(folder) / f"inproc_{name}.zarr")
+        best = [math.inf, math.inf]
+        for k in range(repeat + 1):
+            shutil.rmtree(work, ignore_errors=True)
+            shutil.copytree(src, work)
+            w0, c0 = time.perf_counter(), time.process_time()
+            augment(work, show_progress=False)
+            wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+            if k:
+                best = [min(best[0], wall), min(best[1], cpu)]
+        shutil.rmtree(work, ignore_errors=True)
+        runs[name] = best
+    print(json.dumps(runs))
+
+
 def main() -> None:
+    import sys
+
+    if len(sys.argv) == 6 and sys.argv[1] == "--in-process-worker":
+        _in_process_worker(sys.argv[2], sys.argv[3], sys.argv[4], int(sys.argv[5]))
+        return
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=640, help="frame side in pixels")
     ap.add_argument("--flow-px", type=float, default=48.0,
@@ -165,6 +223,8 @@ def main() -> None:
     ap.add_argument("--stage-frames", type=int, nargs=2, default=[4, 10], metavar=("SHORT", "LONG"),
                     help="frames of the two whole-stage trajectories")
     ap.add_argument("--stage-repeat", type=int, default=3, help="whole-stage runs per command (best of)")
+    ap.add_argument("--in-process", action="store_true",
+                    help="also time the stage function in one process per checkout (no start-up noise)")
     ap.add_argument("--scaling", action="store_true", help="also time 2 trajectories with 1 and 2 workers")
     ap.add_argument("--scaling-frames", type=int, default=10, help="frames per scaling trajectory")
     ap.add_argument("--no-kernels", action="store_true", help="whole stage only")
