@@ -5,7 +5,7 @@ Prints
   blur's ratio to its floor (the same number of ``cv2.remap`` calls on the same float32 linear
   image with the same map type, nothing else; goal <= 1.5x), and peak memory;
 - the whole stage as a user runs it, ``vo-data augment STORE --regime all`` in a fresh process on
-  stores of a 4- and a 10-frame 640 px fixture trajectory (decode, exposure motion, blur, noise,
+  stores of a 10- and a 26-frame 640 px fixture trajectory (decode, exposure motion, blur, noise,
   compression, writes of all three streams): (long - short) / (extra source frames), wall and CPU
   (all threads), against the floor of the same run, summed over the same frames: ``taps``
   single-channel float32 bilinear ``cv2.remap`` with ``taps = 1 + ceil(L / 0.5 px)``, ``L`` the
@@ -220,8 +220,12 @@ def main() -> None:
                     help="OpenCV threads (1 = how the augment stage runs each worker; 0 = OpenCV default)")
     ap.add_argument("--repeats", type=int, default=10, help="timed repeats (median)")
     ap.add_argument("--stage-size", type=int, default=640, help="frame side of the whole-stage stores")
-    ap.add_argument("--stage-frames", type=int, nargs=2, default=[4, 10], metavar=("SHORT", "LONG"),
-                    help="frames of the two whole-stage trajectories")
+    ap.add_argument("--stage-frames", type=int, nargs=2, default=[10, 26], metavar=("SHORT", "LONG"),
+                    help="frames of the two whole-stage trajectories. Both span more than one 8-frame "
+                         "chunk, so both take the block-to-block path and what a process pays once "
+                         "cancels: with 4 frames (one block) against 10, a once-per-process cost only "
+                         "the longer run paid landed in the difference (47-92 ms per frame where 10 "
+                         "against 26 gives 30, load 1)")
     ap.add_argument("--stage-repeat", type=int, default=3, help="whole-stage runs per command (best of)")
     ap.add_argument("--in-process", action="store_true",
                     help="also time the stage function in one process per checkout (no start-up noise)")

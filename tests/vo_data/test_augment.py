@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -291,17 +292,21 @@ def test_augment_frames_uses_flows_on_both_sides():
     flows = np.zeros((2, h, w, 2), np.float32)
     flows[0, ..., 0] = 8.0
     cfg = AugmentConfig(regimes=(Regime.BLUR, Regime.NOMINAL), exposure_ms=100.0, interpolation="linear")
-    out = aug.augment_frames(rgb, flows, np.zeros((2, h, w), np.uint8), 0, range(3), 3, 10.0, "k", cfg)
+    # each frame's motion from its own flows, whether computed in turn or one frame ahead in a thread
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        for motion_pool in (None, pool):
+            out = aug.augment_frames(rgb, flows, np.zeros((2, h, w), np.uint8), 0, range(3), 3, 10.0, "k",
+                                     cfg, motion_pool)
 
-    def ramp(frame):
-        row = out[Regime.BLUR][frame, 4].astype(int)
-        inner = np.nonzero((row != row[0]) & (row != row[-1]))[0]
-        return (int(inner.min()), int(inner.max())) if inner.size else None
+            def ramp(frame):
+                row = out[Regime.BLUR][frame, 4].astype(int)
+                inner = np.nonzero((row != row[0]) & (row != row[-1]))[0]
+                return (int(inner.min()), int(inner.max())) if inner.size else None
 
-    # the edge between columns 19 and 20, spread over d px: columns within 19.5 +- (d/2 + 1/2)
-    assert ramp(0) == (16, 23)
-    assert ramp(1) == (18, 21)
-    assert ramp(2) is None and np.array_equal(out[Regime.BLUR][2], out[Regime.NOMINAL][2])
+            # the edge between columns 19 and 20, spread over d px: columns within 19.5 +- (d/2 + 1/2)
+            assert ramp(0) == (16, 23)
+            assert ramp(1) == (18, 21)
+            assert ramp(2) is None and np.array_equal(out[Regime.BLUR][2], out[Regime.NOMINAL][2])
 
 
 def _sub_frame_psnr(tmp_path, exposures_ms, frames, size=96, interpolation="cubic"):

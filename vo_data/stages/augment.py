@@ -18,7 +18,8 @@ against a sub-frame rendered reference by under 0.2 dB (docs/augment.md).
 Streaming: ``chunk_frames`` (the ``rgb`` chunk) frames at a time, plus one flow on each side, so
 memory is bounded whatever T is; every block is written as whole chunks. A reader thread decodes
 block k+1 and a writer thread compresses block k-1 while block k is computed
-(:class:`vo_data.stages.runner.BlockWriter`), so memory holds three blocks.
+(:class:`vo_data.stages.runner.BlockWriter`), so memory holds three blocks; inside a block a
+third thread computes frame i+1's exposure motion while frame i is blurred.
 
 Resumable and idempotent, like convert: an array starts with ``complete = false`` and is marked
 complete after its last chunk; the trajectory's ``stages`` attr then records the run. A rerun
@@ -31,7 +32,7 @@ computed from it, e.g. embeddings).
 from __future__ import annotations
 
 import dataclasses
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -141,7 +142,7 @@ class AugmentTask:
 
 def augment_frames(rgb: np.ndarray, flows: np.ndarray, masks: np.ndarray, first_flow: int,
                    frames: range, total_frames: int, rate_hz: float, key: str,
-                   config: AugmentConfig) -> dict[Regime, np.ndarray]:
+                   config: AugmentConfig, motion_pool: Executor | None = None) -> dict[Regime, np.ndarray]:
     """The regime frames of a block (pure: arrays in, arrays out).
 
     Args:
@@ -155,6 +156,8 @@ def augment_frames(rgb: np.ndarray, flows: np.ndarray, masks: np.ndarray, first_
         rate_hz: the trajectory's frame rate (the flows span 1/rate_hz s).
         key: trajectory key (noise seeding).
         config: the stage config.
+        motion_pool: an executor (one thread) that computes the next frame's exposure motion
+            while this one is blurred; None computes each in turn. Same result either way.
 
     Returns:
         regime -> (len(frames),H,W) uint8, for ``config.regimes``.
@@ -168,17 +171,24 @@ def augment_frames(rgb: np.ndarray, flows: np.ndarray, masks: np.ndarray, first_
             return None, None
         return flows[j - first_flow], masks[j - first_flow]
 
+    def motion_at(i: int) -> np.ndarray:
+        (f_prev, m_prev), (f_next, m_next) = flow_at(i - 1), flow_at(i)
+        if f_prev is None and f_next is None:  # a single-frame trajectory: nothing moves
+            return np.zeros((h, w, 2), np.float32)
+        return exposure_motion(f_prev, f_next, m_prev, m_next, config.exposure_s, rate_hz)
+
+    # With a pool, frame b+1's exposure motion is computed while frame b is blurred (both release
+    # the GIL); each frame's motion depends on its own flows only, so the bytes are the same.
+    submit = motion_pool.submit if motion_pool is not None else lambda fn, *a: _done(fn(*a))
+    ahead = submit(motion_at, frames[0]) if need_blur and n else None
     for b, i in enumerate(frames):
         grey = cv2.cvtColor(rgb[b], cv2.COLOR_RGB2GRAY)
         if Regime.NOMINAL in out:
             out[Regime.NOMINAL][b] = grey
         if not need_blur:
             continue
-        (f_prev, m_prev), (f_next, m_next) = flow_at(i - 1), flow_at(i)
-        if f_prev is None and f_next is None:  # a single-frame trajectory: nothing moves
-            motion = np.zeros((h, w, 2), np.float32)
-        else:
-            motion = exposure_motion(f_prev, f_next, m_prev, m_next, config.exposure_s, rate_hz)
+        motion = ahead.result()
+        ahead = submit(motion_at, frames[b + 1]) if b + 1 < n else None
         blurred = motion_blur_grey(grey, motion, config.gamma, INTERPOLATIONS[config.interpolation])
         if Regime.BLUR in out:
             out[Regime.BLUR][b] = blurred
@@ -186,6 +196,13 @@ def augment_frames(rgb: np.ndarray, flows: np.ndarray, masks: np.ndarray, first_
             out[Regime.BLUR_NOISE][b] = gamma_noise(blurred, config.noise_sigma, config.gamma,
                                                     frame_rng(config.seed, key, i))
     return out
+
+
+def _done(value) -> Future:
+    """A future that already holds ``value`` (augment_frames without a pool)."""
+    future: Future = Future()
+    future.set_result(value)
+    return future
 
 
 def _plan(group, task: AugmentTask) -> list[Regime]:
@@ -270,6 +287,7 @@ def _build(group, task: AugmentTask, todo: list[Regime], progress: Callable[[int
 
     ranges = list(store.iter_chunk_ranges(t, chunk))
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="augment-read") as reader, \
+            ThreadPoolExecutor(max_workers=1, thread_name_prefix="augment-motion") as motion_pool, \
             BlockWriter("augment-write", progress) as writer:
         ahead = reader.submit(read, *ranges[0], None) if ranges else None
         for k, (start, stop) in enumerate(ranges):
@@ -277,7 +295,8 @@ def _build(group, task: AugmentTask, todo: list[Regime], progress: Callable[[int
             # the next block's frame `stop` needs flow stop - 1, the last one read here
             carry = (flows[-1], masks[-1]) if len(flows) and f0 + len(flows) == stop else None
             ahead = reader.submit(read, *ranges[k + 1], carry) if k + 1 < len(ranges) else None
-            block = augment_frames(rgb, flows, masks, f0, range(start, stop), t, rate_hz, task.key, block_cfg)
+            block = augment_frames(rgb, flows, masks, f0, range(start, stop), t, rate_hz, task.key, block_cfg,
+                                   motion_pool)
             writer.submit(write, start, block)
     for r in todo:
         store.mark_array_complete(arrays[r])
