@@ -15,7 +15,8 @@ Prints
   same two stores in one process per checkout, each timed as the best of ``--stage-repeat`` runs
   after a warm-up (wall and process CPU, all threads): without the ~1.4 s of a fresh process's
   imports, whose variance under load swamps the few hundred ms the extra frames cost;
-- with ``--scaling``: two trajectories with ``--workers 1`` and ``--workers 2``.
+- with ``--scaling``: two trajectories with ``--workers 1`` and ``--workers 2``, per frame from a
+  short and a long run (so the dask cluster's start-up cancels).
 
     .venv/bin/python benchmarks/bench_augment.py [--size 640] [--flow-px 48] [--repeats 10] [--scaling]
 """
@@ -154,13 +155,13 @@ def whole_stage(args) -> None:
                       f"source frame (runs {p.short.wall_s:.3f} / {p.long.wall_s:.3f} s wall, "
                       f"{p.short.cpu_s:.3f} / {p.long.cpu_s:.3f} s CPU), {st.load()}")
         if args.scaling:
-            src = st.fixture_store(folder, args.scaling_frames, args.stage_size, trajectories=2)
-            work = str(folder / "work_scaling.zarr")
-            one, two = (st.run_cli(["augment", work, "--regime", "all", "--workers", str(k)], [(work, src)],
-                                   args.stage_repeat) for k in (1, 2))
-            print(f"2 trajectories x {args.scaling_frames} frames: 1 worker {one.wall_s:.2f} s, 2 workers "
-                  f"{two.wall_s:.2f} s wall: speed-up {one.wall_s / two.wall_s:.2f}x (CPU {one.cpu_s:.2f} / "
-                  f"{two.cpu_s:.2f} s; dask start-up included), {st.load()}")
+            def run(frames: int, workers: int) -> st.Run:
+                src = st.fixture_store(folder, frames, args.stage_size, trajectories=2)
+                work = str(folder / f"work_scaling{frames}.zarr")
+                return st.run_cli(["augment", work, "--regime", "all", "--workers", str(workers)],
+                                  [(work, src)], args.stage_repeat)
+
+            print(st.scaling(run, *args.scaling_frames))
 
 
 def _in_process(short_url: str, long_url: str, extra: int, repeat: int, folder: Path,
@@ -230,7 +231,8 @@ def main() -> None:
     ap.add_argument("--in-process", action="store_true",
                     help="also time the stage function in one process per checkout (no start-up noise)")
     ap.add_argument("--scaling", action="store_true", help="also time 2 trajectories with 1 and 2 workers")
-    ap.add_argument("--scaling-frames", type=int, default=10, help="frames per scaling trajectory")
+    ap.add_argument("--scaling-frames", type=int, nargs=2, default=[10, 26], metavar=("SHORT", "LONG"),
+                    help="frames per scaling trajectory, short and long run")
     ap.add_argument("--no-kernels", action="store_true", help="whole stage only")
     ap.add_argument("--baseline", type=Path, default=None,
                     help="another checkout whose whole stage is timed in the same run, for comparison")

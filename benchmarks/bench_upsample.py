@@ -11,11 +11,12 @@ Prints
   parallel over trajectories), as wall time and as the thread's CPU time (which other
   processes on a shared machine hardly disturb);
 - the whole stage as a user runs it, ``vo-data upsample IN OUT --rate-hz R`` in a fresh process on
-  stores of a 4- and a 10-frame 640 px fixture trajectory (decode, render, flow, compression,
+  stores of a 10- and a 26-frame 640 px fixture trajectory (decode, render, flow, compression,
   writes): (long - short) / (extra output frames), wall and CPU (all threads of the process),
   against the floor of the same run (goal <= 5x; see benchmarks/stage_timing.py);
-- with ``--scaling``: two trajectories with ``--workers 1`` and ``--workers 2`` (the figure the
-  64-worker projection in docs/upsample.md scales from);
+- with ``--scaling``: two trajectories with ``--workers 1`` and ``--workers 2``, per output frame
+  from a short and a long run so that dask's start-up cancels (the figure the 64-worker
+  projection in docs/augment.md scales from);
 - peak memory of `vo_data.stages.upsample.upsample` on a 50- and a 200-frame trajectory, each in
   a fresh process (max RSS and tracemalloc peak; goal: the same for both).
 
@@ -183,12 +184,16 @@ def time_stage(folder: Path, size: int, frames: tuple[int, int], rates: list[flo
     return res
 
 
-def time_scaling(folder: Path, size: int, frames: int, repeat: int) -> tuple[st.Run, st.Run]:
-    """`vo-data upsample --rate-hz 40` of a two-trajectory store with 1 and with 2 workers."""
-    src = st.fixture_store(folder, frames, size, trajectories=2)
-    out = str(folder / "out_scaling.zarr")
-    return tuple(st.run_cli(["upsample", src, out, "--rate-hz", "40", "--workers", str(k)], [(out, None)],
-                            repeat) for k in (1, 2))
+def scaling_line(folder: Path, size: int, frames: tuple[int, int], repeat: int) -> str:
+    """`vo-data upsample --rate-hz 40` of two-trajectory stores with 1 and with 2 workers, per output
+    frame from a short and a long run."""
+    def run(n: int, workers: int) -> st.Run:
+        src = st.fixture_store(folder, n, size, trajectories=2)
+        out = str(folder / f"out_scaling{n}.zarr")
+        return st.run_cli(["upsample", src, out, "--rate-hz", "40", "--workers", str(workers)], [(out, None)],
+                          repeat)
+
+    return st.scaling(run, *frames, per_source=4, unit="output frame")
 
 
 def main() -> None:
@@ -198,12 +203,14 @@ def main() -> None:
     ap.add_argument("--t0", type=float, default=7.8, help="fixture time of the first source frame (s)")
     ap.add_argument("--mem-size", type=int, default=160, help="image size of the memory runs (px)")
     ap.add_argument("--mem-frames", type=int, nargs="+", default=[50, 200], help="source frames")
-    ap.add_argument("--stage-frames", type=int, nargs=2, default=[4, 10], metavar=("SHORT", "LONG"),
-                    help="source frames of the two whole-stage trajectories")
+    ap.add_argument("--stage-frames", type=int, nargs=2, default=[10, 26], metavar=("SHORT", "LONG"),
+                    help="source frames of the two whole-stage trajectories (both long enough that "
+                         "what a process pays once cancels; 4 against 10 varied by 2x between runs)")
     ap.add_argument("--rates", type=float, nargs="+", default=[40.0, 20.0], help="whole-stage output rates")
     ap.add_argument("--stage-repeat", type=int, default=3, help="whole-stage runs per command (best of)")
     ap.add_argument("--scaling", action="store_true", help="also time 2 trajectories with 1 and 2 workers")
-    ap.add_argument("--scaling-frames", type=int, default=10, help="source frames per scaling trajectory")
+    ap.add_argument("--scaling-frames", type=int, nargs=2, default=[10, 26], metavar=("SHORT", "LONG"),
+                    help="source frames per scaling trajectory, short and long run")
     ap.add_argument("--no-memory", action="store_true", help="skip the peak-memory runs")
     ap.add_argument("--baseline", type=Path, default=None,
                     help="another checkout whose whole stage is timed in the same run, for comparison")
@@ -258,10 +265,7 @@ def main() -> None:
                       f"{p.extra} extra frames (runs {p.short.wall_s:.2f} / {p.long.wall_s:.2f} s wall, "
                       f"{p.short.cpu_s:.2f} / {p.long.cpu_s:.2f} s CPU), {st.load()}")
         if args.scaling:
-            one, two = time_scaling(folder, args.size, args.scaling_frames, args.stage_repeat)
-            print(f"2 trajectories x {args.scaling_frames} frames to 40 Hz: 1 worker {one.wall_s:.2f} s, "
-                  f"2 workers {two.wall_s:.2f} s wall: speed-up {one.wall_s / two.wall_s:.2f}x "
-                  f"(CPU {one.cpu_s:.2f} / {two.cpu_s:.2f} s; dask start-up included), {st.load()}")
+            print(scaling_line(folder, args.size, args.scaling_frames, args.stage_repeat))
 
     if not args.no_memory:
         print(f"== peak memory of `upsample` to 40 Hz, {args.mem_size}x{args.mem_size}, fresh process each")

@@ -17,6 +17,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 KEY = "Fixture/Data_easy/P000"
 
@@ -99,3 +100,18 @@ def load() -> str:
 
 def cpu_count() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def scaling(run: Callable[[int, int], Run], short: int, long: int, trajectories: int = 2,
+            per_source: int = 1, unit: str = "frame") -> str:
+    """The 1- and 2-worker per-frame figures of a stage over ``trajectories`` trajectories, as
+    (long - short) differences so that the dask cluster's start-up cancels; ``run(frames,
+    workers)`` times the stage on a store of ``trajectories`` x ``frames``; ``per_source`` output
+    frames per extra source frame (4 for upsampling to 40 Hz). Returns the line."""
+    extra = trajectories * (long - short) * per_source
+    one = per_item(run(short, 1), run(long, 1), extra)
+    two = per_item(run(short, 2), run(long, 2), extra)
+    return (f"{trajectories} trajectories x {short} / {long} frames, per {unit} (long - short, dask start-up "
+            f"cancels): 1 worker {one.wall_ms:.1f} ms wall ({one.cpu_ms:.1f} ms CPU), 2 workers "
+            f"{two.wall_ms:.1f} ms wall ({two.cpu_ms:.1f} ms CPU): speed-up {one.wall_ms / two.wall_ms:.2f}x "
+            f"= {one.wall_ms / two.wall_ms / 2:.2f} of ideal, {load()}")
