@@ -32,6 +32,8 @@ train:
 s1:
   env: {reward: {s: 1.0}}
 s3:
+  # the goal is stated at s = 3: 3 x the transitions (120 updates), resumed from the 20 480 runs
+  total_steps: 61440
   env: {reward: {s: 3.0}}
 
 # Smoke-test size: a few PPO updates, seconds each (the whole --tiny pipeline: 456 s at load 17).
