@@ -1,4 +1,4 @@
-total_steps: 20480
+total_steps: 61440
 n_envs: 2
 seed: 0
 device: auto
