@@ -88,10 +88,16 @@ def plot_by_regime(stats: Mapping[Key, dict[str, dict[str, Any]]], s: float, pat
             if i == 0:
                 ax.set_title(f"{rate:g} Hz", fontsize=10)
     handles, labels = axes[0][0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="upper center", ncol=min(len(labels), 4), fontsize=8,
-               bbox_to_anchor=(0.5, 1.0), frameon=False)
-    fig.suptitle(f"Parameters chosen per regime (mean ± std over updates), s = {s:g}", y=1.04)
-    fig.tight_layout()
+    # title and legend get their own band above the panels (inches -> figure fraction), so a long
+    # legend never covers the rate titles
+    ncol = max(1, min(len(labels), 4))
+    h = fig.get_figheight()
+    top = 1.0 - (0.45 + 0.2 * -(-len(labels) // ncol)) / h
+    fig.tight_layout(rect=(0, 0, 1, top))
+    fig.legend(handles, labels, loc="lower center", ncol=ncol, fontsize=8, bbox_to_anchor=(0.5, top),
+               frameon=False)
+    fig.suptitle(f"Parameters chosen per regime (mean ± std over updates), s = {s:g}", y=1.0 - 0.08 / h,
+                 va="top")
     out = _save(fig, path)
     plt.close(fig)
     return out
