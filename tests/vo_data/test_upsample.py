@@ -176,6 +176,29 @@ def test_two_workers_write_the_same_bytes(tmp_path):
     assert a.keys() == b.keys() and all(a[k] == b[k] for k in a)
 
 
+def test_the_shared_parent_group_exists_before_any_worker_starts(tmp_path, monkeypatch):
+    """Sibling trajectories share their env/difficulty group; it is created before the tasks are
+    dispatched, so parallel workers never race to create it (they did: ContainsGroupError)."""
+    import zarr
+
+    from vo_data.stages import upsample as up
+
+    keys = ("Plane/Data_easy/P000", "Plane/Data_easy/P001")
+    src = write_plane_store(tmp_path / "in.zarr", frames=3, keys=keys)
+    seen = {}
+
+    def fake_run_stage(fn, tasks, totals, **kw):
+        root = zarr.open_group(str(tmp_path / "out.zarr"), mode="r")
+        seen["parent"] = "Plane/Data_easy" in root
+        seen["trajectories"] = [k for k in keys if k in root]
+        raise SystemExit(0)
+
+    monkeypatch.setattr(up, "run_stage", fake_run_stage)
+    with pytest.raises(SystemExit):
+        upsample(src, tmp_path / "out.zarr", UpsampleConfig(rate_hz=20.0), workers=2, show_progress=False)
+    assert seen == {"parent": True, "trajectories": []}
+
+
 def test_memory_stays_bounded_with_trajectory_length(tmp_path):
     cfg = UpsampleConfig(rate_hz=40.0)
     srcs = {t: write_plane_store(tmp_path / f"in{t}.zarr", frames=t) for t in (6, 48)}

@@ -244,6 +244,9 @@ def upsample(in_url: str | Path, out_url: str | Path, config: UpsampleConfig = U
         for k in keys:  # a clash with what OUT holds is refused before anything is written
             finished_frames(out_root, k, STAGE, stage_config(config), f"{dst_url}/{k}", DONE,
                             "use a new OUT store")
+        # parallel workers of sibling trajectories must not race to create the same env/difficulty
+        # group (with 2 workers one of them failed with ContainsGroupError, seen in CI)
+        store.require_parents(out_root, keys)
         tasks = [UpsampleTask(k, src_url, dst_url, config) for k in keys]
         totals = []
         for k in keys:
