@@ -78,9 +78,10 @@ from vo_rl.scoring.params import action_from_params, params_from_action
 from vo_rl.streams.splits import SplitConfig, TrajRef, resolve_split
 
 CHECKPOINT_RE = re.compile(r"ckpt_(\d+)_steps\.zip$")
-#: Config keys a --resume may change (they do not change what is learned).
+#: What ``ppo.init_action`` may be (the one-line error of a bad spec).
 INIT_ACTION_EXPECTED = ("expected '' (the centre of the action space), static:NAME, "
                         "static:FAST,PATCH,RANSAC or a `vo-rl pso` result .yaml")
+#: Config keys a --resume may change (they do not change what is learned).
 RESUMABLE_CHANGES = ("total_steps", "device", "vec_env", "workers", "torch_threads",
                      "checkpoint_every", "keep_checkpoints")
 
