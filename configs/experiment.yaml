@@ -19,6 +19,11 @@ train:
     test: ["HardTest*"]        # unseen environments
   env:
     reward: {s: 1.0}
+    # Beyond the paper: the actor also sees the previous step's budget load and KLT/RANSAC losses
+    # (docs/training.md). The second run's policies (paper observation) learned scene-specific
+    # settings that held on the training scenes (+7.1 % over PSO) and not on unseen ones (-0.5 %);
+    # the budget load is the same signal in every scene.
+    frontend_state: true
   ppo:
     n_steps: 256               # rollout per env: 2 x 256 = 512 transitions per update (many small
     batch_size: 128            # updates: a small budget learns more from 40 updates than from 10)

@@ -20,6 +20,8 @@ train:
     updates_per_step: 1        # K frontend updates per decision (paper: 1 in training, 4 on real data)
     max_episode_steps: 0       # 0: episodes end at a trajectory's end only
     fourier_bands: 17          # privileged frame-index encoding
+    frontend_state: false      # beyond the paper: also show the actor the previous step's budget
+                               # load and KLT/RANSAC losses (obs 139 instead of 135)
     reward:
       s: 1.0                   # constraint multiplier: 1 (Jetson TX2 budget) or 3 (three times tighter)
       budget_ms: 100.0

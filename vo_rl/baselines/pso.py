@@ -37,6 +37,7 @@ from vo_data.pool import process_pool
 from vo_data.progress import progress_bar
 from vo_rl import __version__
 from vo_rl.frontend.config import FrontendParams
+from vo_rl.rl.env import play_settings
 from vo_rl.rl.rollout import StaticController, mean_reward, play
 from vo_rl.rl.train import load_train_config
 from vo_rl.scoring.params import index_from_action, params_from_action
@@ -247,7 +248,7 @@ def optimise_static(stores: Sequence[str], config: str, section: str, split: str
     refs = resolve_split(stores, tc.splits, split, env_cfg.loader.schedule.regimes)
     request = {"s": float(env_cfg.reward.s), "budget": pso.budget, "particles": pso.particles,
                "seed": pso.seed, "data": list(stores), "split": split,
-               "trajectories": [r.name for r in refs], "env": config_to_dict(env_cfg),
+               "trajectories": [r.name for r in refs], "env": play_settings(env_cfg),
                "data_fingerprint": data_fingerprint(refs, [r.array_path for r in env_cfg.loader.schedule.regimes]
                                                     + ["flow_px", "flow_mask"])}
     if out.is_file():  # an identical request was answered already: idempotent rerun, no work

@@ -54,6 +54,7 @@ from vo_rl.baselines.presets import static_params
 from vo_rl.baselines.presets import load_pso_result
 from vo_rl.evaluation import plots
 from vo_rl.evaluation import table as T
+from vo_rl.rl.env import play_settings
 from vo_rl.rl.rollout import PolicyController, StaticController, play
 from vo_rl.rl.train import TrainConfig, load_train_config
 from vo_rl.scoring.record import read_jsonl, write_jsonl
@@ -302,7 +303,7 @@ def job_key(method: MethodSpec, s: float, rate_hz: float, refs: Sequence[Any], e
     arrays = [r.array_path for r in regimes] + ["flow_px", "flow_mask"]
     payload = {"method": dataclasses.asdict(method) | {"params": repr(method.params)}, "s": s,
                "rate_hz": rate_hz, "refs": [dataclasses.asdict(r) for r in refs],
-               "env": config_to_dict(env_cfg), "seed": seed, "version": __version__}
+               "env": play_settings(env_cfg), "seed": seed, "version": __version__}
     if method.run_dir:
         model = Path(method.run_dir) / "model.zip"
         payload["model_sha256"] = (hashlib.sha256(model.read_bytes()).hexdigest() if model.is_file()

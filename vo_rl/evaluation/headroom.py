@@ -82,6 +82,7 @@ from vo_rl.baselines.presets import load_pso_result
 from vo_rl.evaluation import table as T
 from vo_rl.evaluation.evaluate import check_play_options, refs_by_rate
 from vo_rl.frontend.config import FrontendParams
+from vo_rl.rl.env import play_settings
 from vo_rl.rl.rollout import StaticController, play
 from vo_rl.rl.train import TrainConfig, load_train_config
 from vo_rl.scoring import params as grid
@@ -277,7 +278,7 @@ def make_job(params: FrontendParams, name: str, kind: str, rate_hz: float, refs:
     """
     env = _play_env(env_cfg)
     payload = {"params": dataclasses.asdict(params), "rate_hz": float(rate_hz),
-               "refs": [dataclasses.asdict(r) for r in refs], "env": config_to_dict(env), "seed": int(seed),
+               "refs": [dataclasses.asdict(r) for r in refs], "env": play_settings(env), "seed": int(seed),
                "version": __version__, "data": data if data is not None else data_key(refs, env_cfg)}
     key = hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()
     rate = "pooled-" + "-".join(sorted({_fmt_num(r.rate_hz) for r in refs})) if rate_hz == POOLED else _fmt_num(rate_hz)

@@ -28,7 +28,14 @@ Observation (``Dict``, see :mod:`vo_rl.rl.policy`):
     (0 when there was no such step since the reset); [130:133] the parameters applied in the
     previous step, as the action at the centre of their grid bins (``params.action_from_params``,
     in (-1, 1); 0 after a reset); [133] 1 if frame t starts a new sequence; [134] 1 on the first
-    step after a reset.
+    step after a reset. That is the paper's observation (``OBS_DIM``).
+  * with ``EnvConfig.frontend_state`` (beyond the paper; ``OBS_DIM_STATE`` = 139), four more
+    entries describe the previous step's final update, all of them things the frontend knows on
+    a robot (no ground truth): [135] its budget load ``s beta0 tau_hat K / B`` (the runtime
+    model's estimate of that update, scaled to the step of K updates; above 1 is over budget,
+    clipped to [0, 4]); [136] corners it detected / ``num_pts``; [137] the share of the points
+    handed to KLT that KLT lost; [138] the share RANSAC rejected. All 0 after a reset. A policy
+    trained without them reads the first 135 entries (:func:`actor_obs`).
   * ``priv`` (34,) float32, critic only: the split index of frame t as Fourier features,
     :func:`fourier_features`.
 """
@@ -45,7 +52,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from vo_data.config import check_range
+from vo_data.config import check_range, config_to_dict
 from vo_data.errors import UserError
 from vo_data.geometry import FlowMask
 from vo_rl.encoder.model import EMBED_DIM, embed_gray, load_encoder
@@ -54,6 +61,7 @@ from vo_rl.frontend.config import FrontendConfig
 from vo_rl.scoring import params as action_params
 from vo_rl.scoring.record import frame_record
 from vo_rl.scoring.reward import RewardConfig, StepReward, step_reward
+from vo_rl.scoring import runtime_model
 from vo_rl.scoring.runtime_model import RuntimeModelConfig
 from vo_rl.streams.loader import LoaderConfig, LoaderFrame, RegimeStream
 from vo_rl.streams.splits import TrajRef
@@ -63,13 +71,21 @@ FOURIER_BANDS = 17
 N_COUNTS = 2
 N_PARAMS = 3
 N_FLAGS = 2
+#: The paper's observation: embedding, counts, last action, flags.
 OBS_DIM = EMBED_DIM + N_COUNTS + N_PARAMS + N_FLAGS
+#: Frontend-state entries after the paper's (``EnvConfig.frontend_state``): budget load,
+#: detected share, KLT-lost share, RANSAC-rejected share of the previous step's final update.
+N_STATE = 4
+OBS_DIM_STATE = OBS_DIM + N_STATE
+#: Budget loads above this are clipped (4 x the budget is far past any useful setting).
+MAX_BUDGET_LOAD = 4.0
 #: Slices of ``obs`` (for evaluation/export and tests).
 SLICE_EMBED = slice(0, EMBED_DIM)
 SLICE_COUNTS = slice(EMBED_DIM, EMBED_DIM + N_COUNTS)
 SLICE_PARAMS = slice(EMBED_DIM + N_COUNTS, EMBED_DIM + N_COUNTS + N_PARAMS)
 INDEX_NEW_SEQUENCE = OBS_DIM - 2
 INDEX_FIRST_STEP = OBS_DIM - 1
+SLICE_STATE = slice(OBS_DIM, OBS_DIM_STATE)
 
 
 def fourier_features(index: int | np.ndarray, bands: int = FOURIER_BANDS) -> np.ndarray:
@@ -108,6 +124,9 @@ class EnvConfig:
         reward: budget side of the reward (constraint multiplier ``s``, ``budget_ms``).
         runtime_model: runtime-model coefficients (the paper's Table II by default).
         loader: regime schedule and stream settings.
+        frontend_state: also show the actor the previous step's frontend state (budget load,
+            detected, KLT-lost and RANSAC-rejected shares; module docstring). Off: the paper's
+            observation.
     """
 
     updates_per_step: int = 1
@@ -117,6 +136,7 @@ class EnvConfig:
     reward: RewardConfig = field(default_factory=RewardConfig)
     runtime_model: RuntimeModelConfig = field(default_factory=RuntimeModelConfig)
     loader: LoaderConfig = field(default_factory=LoaderConfig)
+    frontend_state: bool = False
 
     def __post_init__(self) -> None:
         check_range("updates_per_step", self.updates_per_step, 1, 1000)
@@ -124,10 +144,34 @@ class EnvConfig:
         check_range("fourier_bands", self.fourier_bands, 1, 30)
 
 
+def obs_dim(cfg: EnvConfig) -> int:
+    """Length of the actor's observation under ``cfg`` (``OBS_DIM`` or ``OBS_DIM_STATE``)."""
+    return OBS_DIM_STATE if cfg.frontend_state else OBS_DIM
+
+
+def actor_obs(obs: np.ndarray, dim: int) -> np.ndarray:
+    """The first ``dim`` entries of an observation (of one or a batch): a policy trained on the
+    paper's observation reads those of a longer one, since the extra entries come last."""
+    if obs.shape[-1] < dim:
+        raise ValueError(f"an observation of {obs.shape[-1]} entries; the policy expects {dim} "
+                         "(was it trained with EnvConfig.frontend_state?)")
+    return obs[..., :dim]
+
+
+def play_settings(cfg: EnvConfig) -> dict[str, Any]:
+    """``cfg`` as a dict without ``frontend_state``: what a play's records depend on, for the
+    cache keys of PSO, headroom and evaluation jobs. The flag shapes only the observation a run
+    is trained on, and a played run reads its own layout whatever the flag (:func:`actor_obs`,
+    :func:`vo_rl.rl.rollout.play`), so results from before the flag existed stay valid."""
+    out = config_to_dict(cfg)
+    out.pop("frontend_state", None)
+    return out
+
+
 def observation_space(cfg: EnvConfig) -> spaces.Dict:
     """The Dict observation space of :class:`FrontendEnv`."""
     return spaces.Dict({
-        "obs": spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32),
+        "obs": spaces.Box(-np.inf, np.inf, (obs_dim(cfg),), np.float32),
         "priv": spaces.Box(-1.0, 1.0, (2 * cfg.fourier_bands,), np.float32),
     })
 
@@ -144,39 +188,76 @@ def _tracked_count(result: Any) -> int:
     return int(result.n_tracked)
 
 
+def frontend_state(result: Any, params: Any, load_scale: float, runtime_cfg: RuntimeModelConfig,
+                   num_pts: int) -> np.ndarray:
+    """(N_STATE,) float32 frontend-state entries of one update (module docstring, [135:139]).
+
+    Args:
+        result: the update (``UpdateResult``: ``n_klt``, ``n_ransac``, ``N_ransac``,
+            ``n_detected``, ``n_features``, ``n_lost_klt``, ``n_lost_ransac``).
+        params: the parameters it ran with (its KLT patch size enters the runtime model).
+        load_scale: ``s beta0 K / B`` in 1/ms: the modelled runtime times this is the budget load.
+        runtime_cfg: the runtime model.
+        num_pts: the normaliser of the detected count.
+    """
+    tau_ms = runtime_model.step_runtime_ms(runtime_cfg, [result.n_klt], params.patch_size,
+                                           [result.n_ransac], [result.N_ransac])
+    handed = max(int(result.n_features), 1)
+    return np.array([min(max(tau_ms * load_scale, 0.0), MAX_BUDGET_LOAD),
+                     result.n_detected / float(num_pts),
+                     result.n_lost_klt / handed,
+                     result.n_lost_ransac / handed], np.float32)
+
+
 class ObservationBuilder:
     """The actor's observation ``obs`` and the state it carries from one decision step to the next.
 
     The one place that lays out ``obs`` (module docstring: embedding, the two feature counts /
-    ``num_pts``, the previous step's parameters as bin-centre actions, the two flags).
-    :class:`FrontendEnv` uses it in training and evaluation, and a deployment that runs the
-    frontend itself (the VIO, :mod:`vo_rl.vio.policy`) uses the same object, so both build the
-    observation with the same features and the same normalisation.
+    ``num_pts``, the previous step's parameters as bin-centre actions, the two flags, then the
+    frontend state). :class:`FrontendEnv` uses it in training and evaluation, and a deployment
+    that runs the frontend itself (the VIO, :mod:`vo_rl.vio.policy`) uses the same object, so both
+    build the observation with the same features and the same normalisation. It always builds
+    all ``OBS_DIM_STATE`` entries; an env without ``frontend_state`` shows the actor the first
+    ``OBS_DIM`` (:func:`actor_obs`).
 
     Args:
         num_pts: the normaliser of the feature counts (the training env's ``frontend.num_pts``).
+        reward: the budget (``s``, ``budget_ms``) the budget load is relative to.
+        runtime_cfg: the runtime model (its ``beta0`` too).
+        updates_per_step: K, the updates one budget covers.
     """
 
-    def __init__(self, num_pts: int) -> None:
+    def __init__(self, num_pts: int, reward: RewardConfig = RewardConfig(),
+                 runtime_cfg: RuntimeModelConfig = RuntimeModelConfig(), updates_per_step: int = 1) -> None:
         self.num_pts = int(num_pts)
+        self.runtime_cfg = runtime_cfg
+        self.load_scale = reward.s * runtime_cfg.beta0 * int(updates_per_step) / reward.budget_ms
         self.counts = np.zeros(N_COUNTS, np.float32)
         self.last_action = np.zeros(N_PARAMS, np.float32)
+        self.state = np.zeros(N_STATE, np.float32)
         self.first = True
 
+    @classmethod
+    def for_env(cls, cfg: EnvConfig) -> "ObservationBuilder":
+        """The builder of an env with settings ``cfg``."""
+        return cls(cfg.frontend.num_pts, cfg.reward, cfg.runtime_model, cfg.updates_per_step)
+
     def reset(self) -> None:
-        """After a reset: no previous step (counts and parameters 0, first-step flag 1)."""
+        """After a reset: no previous step (counts, parameters and state 0, first-step flag 1)."""
         self.counts[:] = 0.0
         self.last_action[:] = 0.0
+        self.state[:] = 0.0
         self.first = True
 
     def build(self, embedding: np.ndarray, new_sequence: bool) -> np.ndarray:
-        """(OBS_DIM,) float32 for the frame about to be processed (its embedding and flag)."""
-        obs = np.empty(OBS_DIM, np.float32)
+        """(OBS_DIM_STATE,) float32 for the frame about to be processed (its embedding and flag)."""
+        obs = np.empty(OBS_DIM_STATE, np.float32)
         obs[SLICE_EMBED] = embedding
         obs[SLICE_COUNTS] = self.counts
         obs[SLICE_PARAMS] = self.last_action
         obs[INDEX_NEW_SEQUENCE] = float(new_sequence)
         obs[INDEX_FIRST_STEP] = float(self.first)
+        obs[SLICE_STATE] = self.state
         return obs
 
     def end_step(self, last_result: Any, params: Any) -> None:
@@ -185,6 +266,7 @@ class ObservationBuilder:
         self.counts[1] = self.counts[0]
         self.counts[0] = _tracked_count(last_result) / float(self.num_pts)
         self.last_action[:] = action_params.action_from_params(params)
+        self.state[:] = frontend_state(last_result, params, self.load_scale, self.runtime_cfg, self.num_pts)
         self.first = False
 
 
@@ -220,7 +302,8 @@ class FrontendEnv(gym.Env):
         self._frontend = None
         self._frontend_key: tuple | None = None
         self._frame: LoaderFrame | None = None   # observed, not yet processed
-        self._observation = ObservationBuilder(cfg.frontend.num_pts)
+        self._observation = ObservationBuilder.for_env(cfg)
+        self._obs_dim = obs_dim(cfg)
         self._steps = 0
         self.live_embeddings = 0   # frames embedded live (no cache), for tests and logs
 
@@ -252,7 +335,7 @@ class FrontendEnv(gym.Env):
         self._frontend.reset()
 
     def _obs(self, frame: LoaderFrame) -> dict[str, np.ndarray]:
-        obs = self._observation.build(self._embedding(frame), frame.new_sequence)
+        obs = self._observation.build(self._embedding(frame), frame.new_sequence)[:self._obs_dim]
         return {"obs": obs, "priv": fourier_features(frame.split_index, self.cfg.fourier_bands)}
 
     # -- gym API ---------------------------------------------------------------------------------
@@ -326,7 +409,9 @@ class FrontendEnv(gym.Env):
         info.update({name: getattr(r, name) for name in _STEP_REWARD_FIELDS})
         info.update(fast_threshold=params.fast_threshold, patch_size=params.patch_size,
                     ransac_px=params.ransac_px, n_tracked=_tracked_count(results[-1]),
-                    n_updates=len(results))
+                    n_detected=int(results[-1].n_detected), n_features=int(results[-1].n_features),
+                    n_lost_klt=int(results[-1].n_lost_klt),
+                    n_lost_ransac=int(results[-1].n_lost_ransac), n_updates=len(results))
         if step_records is not None:
             info["records"] = step_records
         return self._obs(obs_frame), float(r.reward), False, bool(truncated), info

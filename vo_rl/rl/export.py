@@ -268,6 +268,12 @@ def layout_from_env_json(env_json: dict[str, Any]) -> ObsLayout:
         names[p0 + j] = f"last_action_{what} (bin centre in (-1, 1); 0 after a reset)"
     names[lay["new_sequence"]] = "new_sequence (1 on a trajectory's first frame)"
     names[lay["first_step"]] = "first_step (1 on the first step after a frontend reset)"
+    if "frontend_state" in lay:
+        f0, _ = lay["frontend_state"]
+        for j, what in enumerate(("budget_load (s beta0 tau_hat K / B, clipped to [0, 4])",
+                                  "detected / num_pts", "klt_lost / points handed to KLT",
+                                  "ransac_rejected / points handed to KLT")):
+            names[f0 + j] = f"prev_step_{what}"
     names = [n or f"obs[{i}]" for i, n in enumerate(names)]
     return ObsLayout(obs_dim=int(env_json["obs_dim"]), embed_offset=int(e0), embed_dim=int(e1 - e0),
                      names=tuple(names))

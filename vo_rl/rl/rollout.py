@@ -9,8 +9,9 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
+from vo_data.errors import UserError
 from vo_rl.encoder.model import EMBED_DIM, embed_gray, load_encoder
-from vo_rl.rl.env import FrontendEnv
+from vo_rl.rl.env import OBS_DIM, OBS_DIM_STATE, FrontendEnv, actor_obs
 from vo_rl.rl.policy import DeterministicActor
 from vo_rl.rl.train import load_run
 from vo_rl.scoring.params import params_from_action
@@ -29,7 +30,12 @@ class StaticController:
 
 
 class PolicyController:
-    """An RL run's deterministic actor over ``obs["obs"]``, mapped by :mod:`vo_rl.scoring.params`."""
+    """An RL run's deterministic actor over ``obs["obs"]``, mapped by :mod:`vo_rl.scoring.params`.
+
+    ``obs_dim`` is the length of the observation the run was trained on (its ``env.json``); the
+    actor reads that many entries of what it is given (:func:`vo_rl.rl.env.actor_obs`), so a run
+    on the paper's observation plays in an env that also builds the frontend state.
+    """
 
     needs_obs = True
 
@@ -39,11 +45,16 @@ class PolicyController:
         self.actor = DeterministicActor(model.policy).eval()
         self.encoder, self.encoder_id = load_encoder(Path(run_dir) / env_json.get("encoder_dir", "encoder"))
         self.env_json = env_json
+        self.obs_dim = int(env_json.get("obs_dim", OBS_DIM))
+        if self.obs_dim not in (OBS_DIM, OBS_DIM_STATE):
+            raise UserError(f"{Path(run_dir) / 'env.json'}: obs_dim {self.obs_dim}; expected {OBS_DIM} "
+                            f"or {OBS_DIM_STATE} (a run trained with another observation layout)")
         self._torch = torch
 
     def __call__(self, obs: dict[str, np.ndarray] | None) -> Any:
+        x = np.ascontiguousarray(actor_obs(obs["obs"], self.obs_dim))
         with self._torch.no_grad():
-            a = self.actor(self._torch.from_numpy(obs["obs"][None])).numpy()[0]
+            a = self.actor(self._torch.from_numpy(x[None])).numpy()[0]
         return params_from_action(a.astype(np.float64))
 
     def embed(self, gray: np.ndarray) -> np.ndarray:
@@ -76,6 +87,8 @@ def play(refs: Sequence[Any], env_cfg: Any, seed: int, controller: Any, *,
     needs_obs = bool(getattr(controller, "needs_obs", True)) or on_obs is not None
     cfg = dataclasses.replace(env_cfg, max_episode_steps=0,
                               loader=dataclasses.replace(env_cfg.loader, shuffle=False))
+    if getattr(controller, "obs_dim", OBS_DIM) > OBS_DIM and not cfg.frontend_state:
+        cfg = dataclasses.replace(cfg, frontend_state=True)  # the run reads the frontend state too
     if embed is None:  # no live encoder: frames without a cached embedding show zeros
         embed = lambda gray: np.zeros(EMBED_DIM, np.float32)  # noqa: E731
     env = FrontendEnv(list(refs), cfg, seed, encoder_id=encoder_id if needs_obs else None,

@@ -300,11 +300,14 @@ def env_spec(cfg: TrainConfig, encoder_id: str) -> dict[str, Any]:
     def sl(s: slice) -> list[int]:
         return [s.start, s.stop]
 
-    return {"obs_dim": venv.OBS_DIM, "priv_dim": 2 * cfg.env.fourier_bands,
+    layout = {"embedding": sl(venv.SLICE_EMBED), "counts": sl(venv.SLICE_COUNTS),
+              "last_action": sl(venv.SLICE_PARAMS), "new_sequence": venv.INDEX_NEW_SEQUENCE,
+              "first_step": venv.INDEX_FIRST_STEP}
+    if cfg.env.frontend_state:
+        layout["frontend_state"] = sl(venv.SLICE_STATE)
+    return {"obs_dim": venv.obs_dim(cfg.env), "priv_dim": 2 * cfg.env.fourier_bands,
             "fourier_bands": cfg.env.fourier_bands,
-            "obs_layout": {"embedding": sl(venv.SLICE_EMBED), "counts": sl(venv.SLICE_COUNTS),
-                           "last_action": sl(venv.SLICE_PARAMS), "new_sequence": venv.INDEX_NEW_SEQUENCE,
-                           "first_step": venv.INDEX_FIRST_STEP},
+            "obs_layout": layout,
             "count_scale": cfg.env.frontend.num_pts,
             "env": config_to_dict(cfg.env), "encoder_id": encoder_id, "encoder_dir": "encoder",
             "action": "vo_rl.scoring.params: action in [-1, 1]^3 -> (fast_threshold, patch_size, ransac_px)"}

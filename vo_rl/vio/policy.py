@@ -19,7 +19,9 @@ its observations with, from
   by the *training* env's ``frontend.num_pts`` (``env.json``; the same normalisation as in
   training),
 * the previous step's parameters as their bin-centre action, and the new-sequence / first-step
-  flags (1 on the first image the frontend processes in a run, 0 after).
+  flags (1 on the first image the frontend processes in a run, 0 after),
+* for a run trained with ``frontend_state``, the final update's budget load (the training run's
+  ``s`` and budget, over the K updates of a step here), detected share and KLT / RANSAC losses.
 
 The deterministic actor (:class:`vo_rl.rl.policy.DeterministicActor`) maps it to an action,
 :func:`vo_rl.scoring.params.params_from_action` to ``FrontendParams``. Each decision's cost
@@ -35,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from vo_data.config import load_config
 from vo_data.errors import UserError
 
 #: The paper's protocol on real sequences: one action for four frontend updates.
@@ -92,13 +95,16 @@ class PolicyInLoop:
         if not (run / "env.json").is_file():
             raise UserError(f"--policy {run_dir}: no env.json; expected a run directory written by `vo-rl train`")
         env_json = json.loads((run / "env.json").read_text())
-        if int(env_json.get("obs_dim", -1)) != venv.OBS_DIM:
+        if int(env_json.get("obs_dim", -1)) not in (venv.OBS_DIM, venv.OBS_DIM_STATE):
             raise UserError(f"{run / 'env.json'}: obs_dim {env_json.get('obs_dim')}; expected {venv.OBS_DIM} "
-                            "(a run trained with another observation layout)")
+                            f"or {venv.OBS_DIM_STATE} (a run trained with another observation layout)")
         torch.set_num_threads(1)  # one core for the policy, as in evaluation
         self.controller = PolicyController(run)
-        self.num_pts = int(((env_json.get("env") or {}).get("frontend") or {}).get("num_pts", 200))
-        self.observation = venv.ObservationBuilder(self.num_pts)
+        env = load_config(venv.EnvConfig, env_json.get("env") or {}, str(run / "env.json"))
+        self.num_pts = env.frontend.num_pts
+        # the budget load of the frontend state is relative to one decision step of K updates here
+        self.observation = venv.ObservationBuilder(self.num_pts, env.reward, env.runtime_model,
+                                                   updates_per_step)
         self.updates_per_step = int(updates_per_step)
         self.run_dir = str(run)
         self.train_sizes = sorted({(int(r["width"]), int(r["height"])) for r in
@@ -121,7 +127,8 @@ class PolicyInLoop:
     def params(self, gray: np.ndarray) -> Any:
         if self._k == 0:
             t = time.perf_counter()
-            obs = self.observation.build(self.controller.embed(gray), self._new_sequence)
+            # what the actor reads: the run's own layout (the paper's 135 entries, or 139)
+            obs = self.observation.build(self.controller.embed(gray), self._new_sequence)[:self.controller.obs_dim]
             self._params = self.controller({"obs": obs})
             self.decision_s.append(time.perf_counter() - t)
             self.observations.append(obs)

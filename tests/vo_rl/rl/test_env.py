@@ -16,14 +16,19 @@ from vo_rl.frontend.tracker import KLTFrontend
 from vo_rl.rl.env import (
     INDEX_FIRST_STEP,
     INDEX_NEW_SEQUENCE,
+    MAX_BUDGET_LOAD,
     OBS_DIM,
+    OBS_DIM_STATE,
     SLICE_COUNTS,
     SLICE_EMBED,
     SLICE_PARAMS,
+    SLICE_STATE,
     EnvConfig,
     FrontendEnv,
+    actor_obs,
     fourier_features,
 )
+from vo_rl.scoring.reward import RewardConfig
 from vo_rl.scoring import params as P
 from vo_rl.scoring.reward import step_reward
 from vo_rl.streams.splits import SplitConfig, resolve_split
@@ -89,6 +94,45 @@ def test_observation_layout_and_flags(fixture_store, encoder_dir):
 
     shown = np.asarray(g[Regime(env._frame.regime).array_path][f])
     np.testing.assert_array_equal(o[SLICE_EMBED], embed_gray(enc, shown)[0])
+
+
+def test_frontend_state_entries(fixture_store, encoder_dir):
+    """frontend_state appends the previous step's budget load and loss shares after the paper's
+    135 entries, which stay exactly those of an env without it (same seed, same actions)."""
+    reward = RewardConfig(s=3.0, budget_ms=4.0)   # a tight budget: loads above 1 and clipped ones
+    plain, _ = _env(fixture_store, encoder_dir, EnvConfig(reward=reward), seed=3)
+    state, _ = _env(fixture_store, encoder_dir, EnvConfig(reward=reward, frontend_state=True), seed=3)
+    assert state.observation_space["obs"].shape == (OBS_DIM_STATE,)
+    o_plain, _ = plain.reset(seed=3)
+    o_state, _ = state.reset(seed=3)
+    assert o_state["obs"].shape == (OBS_DIM_STATE,) and np.all(o_state["obs"][SLICE_STATE] == 0)
+    rng = np.random.default_rng(1)
+    n, beta0 = FrontendConfig().num_pts, 10.0
+    over = clipped = 0
+    for step in range(50):
+        np.testing.assert_array_equal(o_state["obs"][:OBS_DIM], o_plain["obs"])
+        a = rng.uniform(-1, 1, 3).astype(np.float32)
+        o_plain, r1, _, trunc, _ = plain.step(a)
+        o_state, r2, _, trunc2, info = state.step(a)
+        assert r1 == r2 and trunc == trunc2
+        got = o_state["obs"][SLICE_STATE]
+        load = 3.0 * beta0 * info["tau_hat_ms"] / 4.0          # K = 1: the step is its one update
+        assert got[0] == pytest.approx(min(load, MAX_BUDGET_LOAD), rel=1e-5), step
+        if info["D_s"] > 0 and load < MAX_BUDGET_LOAD:           # the reward's overrun is load - 1
+            assert got[0] - 1.0 == pytest.approx(info["D_s"], rel=1e-4, abs=1e-6)
+            over += 1
+        clipped += load > MAX_BUDGET_LOAD
+        handed = max(info["n_features"], 1)
+        np.testing.assert_allclose(got[1:], [info["n_detected"] / n, info["n_lost_klt"] / handed,
+                                             info["n_lost_ransac"] / handed], rtol=1e-6)
+        if trunc:
+            o_plain, _ = plain.reset()
+            o_state, _ = state.reset()
+            assert np.all(o_state["obs"][SLICE_STATE] == 0)
+    assert over > 0 and clipped > 0
+    with pytest.raises(ValueError, match="expects 139"):
+        actor_obs(o_plain["obs"], OBS_DIM_STATE)
+    np.testing.assert_array_equal(actor_obs(o_state["obs"], OBS_DIM), o_state["obs"][:OBS_DIM])
 
 
 def test_rewards_equal_the_bare_frontend_pipeline(fixture_store, encoder_dir):
@@ -224,3 +268,15 @@ def test_registered_env_passes_the_checker_and_steps_like_the_class(fixture_stor
         gym.make(ENV_ID, stores=[fixture_store])
     with pytest.raises(UserError, match="updates_per_step"):
         gym.make(ENV_ID, stores=[fixture_store], encoder_dir=encoder_dir, config={"updates_per_step": 0})
+
+
+def test_play_settings_leave_out_only_the_observation_flag():
+    """PSO, headroom and evaluation cache keys ignore frontend_state (it shapes only what a run
+    is trained on) and see every other setting."""
+    from vo_rl.rl.env import play_settings
+
+    base = play_settings(EnvConfig())
+    assert "frontend_state" not in base
+    assert play_settings(EnvConfig(frontend_state=True)) == base
+    assert play_settings(EnvConfig(reward=RewardConfig(s=3.0))) != base
+    assert play_settings(EnvConfig(updates_per_step=4)) != base

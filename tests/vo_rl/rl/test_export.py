@@ -15,6 +15,7 @@ from vo_rl.rl.export import (
     DeployablePolicy,
     ObsLayout,
     export_policy,
+    layout_from_env_json,
     load_torchscript,
     params_batch,
     run_onnx,
@@ -143,27 +144,80 @@ def test_action_to_params_matches_params_module_at_bin_edges():
     np.testing.assert_array_equal(got, params_batch(acts))
 
 
-@pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
-    """A tiny real run of `vo_rl.rl.train` on a fixture store."""
+def _tiny_run(root, frontend_state: bool = False):
+    """A tiny real run of `vo_rl.rl.train` on a fixture store in ``root``; returns (run, store)."""
     import yaml
     from conftest import make_fixture_store
 
     from vo_rl.encoder.model import save_encoder
     from vo_rl.rl.train import load_train_config, train
 
-    root = tmp_path_factory.mktemp("export_run")
     store = make_fixture_store(root, trajectories=1, frames=8, size=H)
     torch.manual_seed(0)
     save_encoder(ImageEncoder(), root / "encoder")
     cfg = {"train": {"total_steps": 32, "n_envs": 1, "vec_env": "dummy", "device": "cpu",
                      "checkpoint_every": 32, "encoder": str(root / "encoder"),
+                     "env": {"frontend_state": frontend_state},
                      "ppo": {"n_steps": 16, "batch_size": 8, "n_epochs": 1, "net_pi": [16],
                              "net_vf": [16]}}}
     (root / "train.yaml").write_text(yaml.safe_dump(cfg))
     out = root / "runs" / "tiny"
     train([store], load_train_config(root / "train.yaml"), out, progress=False)
-    return out
+    return out, store
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    """A tiny real run of `vo_rl.rl.train` on a fixture store (the paper's observation)."""
+    return _tiny_run(tmp_path_factory.mktemp("export_run"))[0]
+
+
+def test_frontend_state_run_records_plays_and_exports_its_layout(run_dir, tmp_path):
+    """A run trained with env.frontend_state records the 139-entry layout, plays through
+    `rollout.play` under a config without it (the env then builds the state for it), exports
+    with the state entries named; a paper-layout run reads the first 135 entries of a longer
+    observation and ignores the rest."""
+    import subprocess
+    import sys
+
+    from vo_rl.rl import env as venv
+    from vo_rl.rl.rollout import PolicyController, play
+    from vo_rl.streams.splits import SplitConfig, resolve_split
+
+    run, store = _tiny_run(tmp_path / "state", frontend_state=True)
+    env_json = json.loads((run / "env.json").read_text())
+    assert env_json["obs_dim"] == venv.OBS_DIM_STATE == 139
+    assert env_json["obs_layout"]["frontend_state"] == [135, 139]
+    names = layout_from_env_json(env_json).names
+    assert names[135].startswith("prev_step_budget_load") and names[138].startswith("prev_step_ransac")
+    ctrl = PolicyController(run)
+    assert ctrl.obs_dim == 139
+    seen = []
+
+    class Spy:
+        needs_obs, obs_dim = True, ctrl.obs_dim
+
+        def __call__(self, obs):
+            seen.append(obs["obs"].shape[-1])
+            return ctrl(obs)
+
+    refs = resolve_split([str(store)], SplitConfig(), "train")
+    records = play(refs, venv.EnvConfig(), 0, Spy(), encoder_id=ctrl.encoder_id, embed=ctrl.embed)
+    assert len(records) == sum(r.n_frames for r in refs) and set(seen) == {139}
+    with pytest.raises(ValueError, match="expects 139"):
+        ctrl({"obs": np.zeros(venv.OBS_DIM, np.float32)})
+    proc = subprocess.run([sys.executable, "-m", "vo_rl.cli", "export", str(run), "--format", "onnx",
+                           "--out", str(tmp_path / "onnx")], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    spec = json.loads((tmp_path / "onnx" / "policy_spec.json").read_text())
+    assert spec["inputs"][1]["shape"] == [1, 139 - 128]
+    # the paper-layout run: extra entries after its 135 change nothing
+    old = PolicyController(run_dir)
+    assert old.obs_dim == venv.OBS_DIM
+    obs = np.random.default_rng(0).uniform(-1, 1, venv.OBS_DIM_STATE).astype(np.float32)
+    longer = obs.copy()
+    longer[venv.SLICE_STATE] = 7.0
+    assert old({"obs": obs[:venv.OBS_DIM]}) == old({"obs": longer})
 
 
 def test_export_run_cli_matches_the_evaluated_policy(run_dir, tmp_path):
