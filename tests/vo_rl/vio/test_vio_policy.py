@@ -46,12 +46,39 @@ def _bin_centre(params) -> np.ndarray:
     return np.array([(i + 0.5) / n * 2 - 1 for i, n in ((i_fast, 210), (i_patch, 20), (i_ransac, 100))])
 
 
-def test_vio_observation_equals_the_training_envs(rl_runs):
+@pytest.fixture(scope="module")
+def state_run(rl_runs):
+    """The tiny run of ``rl_runs`` trained again with ``env.frontend_state`` (obs 139)."""
+    import yaml
+
+    from vo_rl.rl.train import load_train_config, train
+
+    root = Path(rl_runs["root"])
+    cfg = yaml.safe_load((root / "train.yaml").read_text())
+    cfg["train"]["env"] = {"frontend_state": True, "reward": {"s": 3.0, "budget_ms": 40.0}}
+    (root / "train_state.yaml").write_text(yaml.safe_dump(cfg))
+    run = root / "runs" / "rl_state"
+    if not (run / "model.zip").is_file():
+        train([rl_runs["store"]], load_train_config(root / "train_state.yaml"), run, progress=False)
+    return str(run)
+
+
+def _budget_load_by_hand(update, patch: int, s: float, budget_ms: float, k: int) -> float:
+    """Table II written out (tau_c + nu1 n_klt + nu2 w^2 + nu3 n_klt w^2 + nu4 n_ransac + nu5
+    N_ransac + nu6 n_ransac N_ransac, in us), times s beta0 K / B, clipped to 4."""
+    nk, w2, nr, Nr = update.n_klt, patch * patch, update.n_ransac, update.N_ransac
+    tau_us = 187.9201 + 0.0731 * nk + 0.0166 * w2 + 0.0010 * nk * w2 + 2.4456 * nr + 0.1042 * Nr + 0.0050 * nr * Nr
+    return min(s * 10.0 * tau_us * 1e-3 * k / budget_ms, 4.0)
+
+
+@pytest.mark.parametrize("layout", ["paper", "frontend_state"])
+def test_vio_observation_equals_the_training_envs(rl_runs, request, layout):
     """FrontendEnv (K = 4, the run's env settings, its own live encoder) against PolicyInLoop fed
     the same grey images through a fresh frontend of the same settings: the same observations
     (bit for bit) and parameters at every decision; and each observation checked field by field
     against a hand computation (encoder forward by hand, counts = n_tracked / num_pts of the
-    step's last update, previous parameters as Table I bin centres, the two flags)."""
+    step's last update, previous parameters as Table I bin centres, the two flags; for a run
+    trained with frontend_state, the budget load from Table II by hand and the loss shares)."""
     import torch
 
     from vo_data.config import load_config, read_yaml_mapping
@@ -63,7 +90,7 @@ def test_vio_observation_equals_the_training_envs(rl_runs):
     from vo_rl.streams.splits import SplitConfig, resolve_split
     from vo_rl.vio.policy import PolicyInLoop
 
-    run = Path(rl_runs["run"])
+    run = Path(rl_runs["run"] if layout == "paper" else request.getfixturevalue("state_run"))
     tc = load_config(TrainConfig, read_yaml_mapping(run / "config.yaml"), "config.yaml")
     cfg = dataclasses.replace(tc.env, updates_per_step=K_UPDATES,
                               loader=dataclasses.replace(tc.env.loader, shuffle=False))
@@ -72,7 +99,7 @@ def test_vio_observation_equals_the_training_envs(rl_runs):
     actor = DeterministicActor(model.policy).eval()
     env = FrontendEnv(refs, cfg, seed=3, encoder_dir=str(run / "encoder"))
     obs, _ = env.reset(seed=3)
-    env_obs, env_params, grays, last_tracked = [], [], [], []
+    env_obs, env_params, grays, last_tracked, last_updates = [], [], [], [], []
     truncated = False
     while not truncated:
         env_obs.append(obs["obs"])
@@ -81,8 +108,9 @@ def test_vio_observation_equals_the_training_envs(rl_runs):
         env_params.append(p)
         step_updates = []
         obs, _, _, truncated, _ = env.step_params(
-            p, observe=lambda f, upd, rec, su=step_updates: (grays.append(f.gray.copy()), su.append(upd.n_tracked)))
-        last_tracked.append(step_updates[-1])
+            p, observe=lambda f, upd, rec, su=step_updates: (grays.append(f.gray.copy()), su.append(upd)))
+        last_tracked.append(step_updates[-1].n_tracked)
+        last_updates.append(step_updates[-1])
     env.close()
     assert env.live_embeddings == len(env_obs) + 1  # + the bootstrap observation
     assert len(grays) == refs[0].n_frames == 16
@@ -109,6 +137,16 @@ def test_vio_observation_equals_the_training_envs(rl_runs):
         want = _bin_centre(env_params[step - 1]) if step else np.zeros(3)
         np.testing.assert_allclose(o[130:133], want, rtol=0, atol=1e-6)
         assert list(o[133:135]) == ([1.0, 1.0] if step == 0 else [0.0, 0.0])
+        assert len(o) == (135 if layout == "paper" else 139)
+        if layout == "frontend_state":
+            if step == 0:
+                assert np.all(o[135:139] == 0)
+                continue
+            u, patch = last_updates[step - 1], env_params[step - 1].patch_size
+            handed = max(u.n_features, 1)
+            want = [_budget_load_by_hand(u, patch, cfg.reward.s, cfg.reward.budget_ms, K_UPDATES),
+                    u.n_detected / cfg.frontend.num_pts, u.n_lost_klt / handed, u.n_lost_ransac / handed]
+            np.testing.assert_allclose(o[135:139], want, rtol=1e-5)
     assert max(last_tracked) > 0
 
 
