@@ -30,6 +30,8 @@ experiment_policies:
   splits:
     train: []                  # none: the policies were trained by `make experiment`
     test: ["DemoHardTest/*"]
+  env:
+    frontend_state: true       # as configs/experiment.yaml (the policies read their own layout anyway)
 
 # The demo pipeline itself (pipelines/demo.py): fixture scenes, rates, baselines, outputs.
 pipeline:
