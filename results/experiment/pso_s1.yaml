@@ -7,10 +7,10 @@ action:
 - -1.0
 - 0.5881728357982463
 - 0.550804144787787
-reward: 1.5931564423885467
+reward: 1.5950058482173934
 initial_swarm:
-  best_reward: 0.6310908868872033
-  mean_reward: -3.8009555167385365
+  best_reward: 0.6295579961967428
+  mean_reward: -3.7658987561872577
 s: 1.0
 budget: 40
 particles: 8
@@ -84,8 +84,8 @@ env:
       max_hold: 64
     shuffle: true
     prefetch: true
-data_fingerprint: 6f1fce467a2458dff71ca8de47719f44175fdca7c57a9f3a8bf1b4cc030403bd
-workers: 1
+data_fingerprint: 84f85900a94a1d035c2c5354006e08ab864d14bbee829b3ab0d6e6660a6e9603
+workers: 2
 evaluations_unique: 40
 n_frames: 824
 config: configs/experiment.yaml:s1

@@ -5,12 +5,12 @@ params:
   ransac_px: 3.0
 action:
 - -1.0
-- -0.39075470327656836
+- -0.3069436307369063
 - 1.0
-reward: 1.4742323198095353
+reward: 1.4754916733132135
 initial_swarm:
-  best_reward: 0.9497094231927702
-  mean_reward: -3.753656189453839
+  best_reward: 0.9564064869767533
+  mean_reward: -3.762357302455662
 s: 3.0
 budget: 120
 particles: 12
@@ -84,9 +84,9 @@ env:
       max_hold: 64
     shuffle: true
     prefetch: true
-data_fingerprint: 6f1fce467a2458dff71ca8de47719f44175fdca7c57a9f3a8bf1b4cc030403bd
+data_fingerprint: 84f85900a94a1d035c2c5354006e08ab864d14bbee829b3ab0d6e6660a6e9603
 workers: 2
-evaluations_unique: 88
+evaluations_unique: 108
 n_frames: 824
 config: configs/experiment.yaml:s3
 optimizer: nevergrad 1.0.12 ConfiguredPSO(omega=0.7213, phip=1.1931, phig=1.1931)

@@ -64,6 +64,7 @@ env:
       max_hold: 64
     shuffle: true
     prefetch: true
+  frontend_state: true
 ppo:
   gamma: 0.99
   gae_lambda: 0.95
