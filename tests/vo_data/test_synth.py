@@ -585,18 +585,28 @@ def test_every_seed_env_pair_gives_a_fixture():
 # --- hard scenes ---------------------------------------------------------------------------
 # Hashes of easy fixtures (rendered rgb + depth at t = 0, 2.5, 7.3 s, 64 px) and of a written
 # Data_easy folder (TestEnv, 2 trajectories x 6 frames, 64 px, seed 3), computed with the code
-# before hard scenes existed (commit b4770f3): Data_easy must stay byte-identical.
+# before hard scenes existed (commit 24c3481, the parent of 1f69d15): Data_easy must stay
+# identical. The folder's hash covers each PNG's decoded pixels (shape, dtype, values), not its
+# file bytes: OpenCV 5 compresses the same pixels into other bytes than 4.x did, and the old
+# code under OpenCV 5.1 gives this same hash (checked when the hash was renewed).
 EASY_RENDERS_BEFORE_HARD = {(3, "TestEnv", 0): "da1a5dfcf4d79b24", (0, "Fixture", 1): "651c1fb3bbc7a95e",
                             (5, "DemoTrain", 2): "a2a195577e25bccc"}
-EASY_TREE_BEFORE_HARD = "a1b79c17e62630f4"
+EASY_TREE_BEFORE_HARD = "fa44b9d23ac8e63e"
 
 
-def _tree_digest(root: Path) -> str:
+def _tree_digest(root: Path, decode_png: bool = False) -> str:
+    """SHA-256 over every file's relative path and bytes; with ``decode_png``, a PNG's decoded
+    pixels instead of its bytes (the encoder's byte stream differs between OpenCV versions)."""
     h = hashlib.sha256()
     for p in sorted(root.rglob("*")):
         if p.is_file():
             h.update(str(p.relative_to(root)).encode())
-            h.update(p.read_bytes())
+            if decode_png and p.suffix == ".png":
+                a = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+                h.update(f"{a.shape}{a.dtype}".encode())
+                h.update(a.tobytes())
+            else:
+                h.update(p.read_bytes())
     return h.hexdigest()
 
 
@@ -610,7 +620,7 @@ def test_easy_fixtures_are_byte_identical_to_before_hard_scenes(tmp_path):
             h.update(depth.tobytes())
         assert h.hexdigest()[:16] == want, (seed, env, index)
     write_synth(tmp_path, SynthConfig(env="TestEnv", trajectories=2, frames=6, size=64, seed=3), progress=False)
-    assert _tree_digest(tmp_path / "TestEnv" / "Data_easy")[:16] == EASY_TREE_BEFORE_HARD
+    assert _tree_digest(tmp_path / "TestEnv" / "Data_easy", decode_png=True)[:16] == EASY_TREE_BEFORE_HARD
     # and the records keep their keys, so outputs of earlier runs are still skipped, not refused
     rec = json.loads((tmp_path / ".vo-synth" / "TestEnv" / "Data_easy" / "P000.json").read_text())
     assert sorted(rec) == ["camera", "env", "frames", "generator", "index", "rate_hz", "seed", "size",
