@@ -1,4 +1,4 @@
-total_steps: 61440
+total_steps: 102400
 n_envs: 2
 seed: 0
 device: auto
