@@ -59,9 +59,9 @@ from vo_rl.encoder.model import EMBED_DIM, embed_gray, load_encoder
 from vo_rl.frontend import KLTFrontend
 from vo_rl.frontend.config import FrontendConfig
 from vo_rl.scoring import params as action_params
+from vo_rl.scoring import runtime_model
 from vo_rl.scoring.record import frame_record
 from vo_rl.scoring.reward import RewardConfig, StepReward, step_reward
-from vo_rl.scoring import runtime_model
 from vo_rl.scoring.runtime_model import RuntimeModelConfig
 from vo_rl.streams.loader import LoaderConfig, LoaderFrame, RegimeStream
 from vo_rl.streams.splits import TrajRef

@@ -45,16 +45,16 @@ class PolicyController:
         self.actor = DeterministicActor(model.policy).eval()
         self.encoder, self.encoder_id = load_encoder(Path(run_dir) / env_json.get("encoder_dir", "encoder"))
         self.env_json = env_json
-        self.obs_dim = int(env_json.get("obs_dim", OBS_DIM))
+        self.obs_dim = int(env_json.get("obs_dim", -1))
         if self.obs_dim not in (OBS_DIM, OBS_DIM_STATE):
-            raise UserError(f"{Path(run_dir) / 'env.json'}: obs_dim {self.obs_dim}; expected {OBS_DIM} "
-                            f"or {OBS_DIM_STATE} (a run trained with another observation layout)")
+            raise UserError(f"{Path(run_dir) / 'env.json'}: obs_dim {env_json.get('obs_dim')}; expected "
+                            f"{OBS_DIM} or {OBS_DIM_STATE} (a run trained with another observation layout)")
         self._torch = torch
 
     def __call__(self, obs: dict[str, np.ndarray] | None) -> Any:
-        x = np.ascontiguousarray(actor_obs(obs["obs"], self.obs_dim))
+        x = actor_obs(obs["obs"], self.obs_dim)[None]  # a prefix of one observation: contiguous
         with self._torch.no_grad():
-            a = self.actor(self._torch.from_numpy(x[None])).numpy()[0]
+            a = self.actor(self._torch.from_numpy(x)).numpy()[0]
         return params_from_action(a.astype(np.float64))
 
     def embed(self, gray: np.ndarray) -> np.ndarray:

@@ -95,11 +95,8 @@ class PolicyInLoop:
         if not (run / "env.json").is_file():
             raise UserError(f"--policy {run_dir}: no env.json; expected a run directory written by `vo-rl train`")
         env_json = json.loads((run / "env.json").read_text())
-        if int(env_json.get("obs_dim", -1)) not in (venv.OBS_DIM, venv.OBS_DIM_STATE):
-            raise UserError(f"{run / 'env.json'}: obs_dim {env_json.get('obs_dim')}; expected {venv.OBS_DIM} "
-                            f"or {venv.OBS_DIM_STATE} (a run trained with another observation layout)")
         torch.set_num_threads(1)  # one core for the policy, as in evaluation
-        self.controller = PolicyController(run)
+        self.controller = PolicyController(run)  # refuses an observation layout it cannot build
         env = load_config(venv.EnvConfig, env_json.get("env") or {}, str(run / "env.json"))
         self.num_pts = env.frontend.num_pts
         # the budget load of the frontend state is relative to one decision step of K updates here

@@ -28,9 +28,8 @@ from vo_rl.rl.env import (
     actor_obs,
     fourier_features,
 )
-from vo_rl.scoring.reward import RewardConfig
 from vo_rl.scoring import params as P
-from vo_rl.scoring.reward import step_reward
+from vo_rl.scoring.reward import RewardConfig, step_reward
 from vo_rl.streams.splits import SplitConfig, resolve_split
 
 

@@ -262,3 +262,23 @@ def test_export_errors_are_user_errors(tmp_path):
         export_run(tmp_path, "tflite")
     with pytest.raises(UserError, match="no trained model"):
         export_run(tmp_path, "onnx")
+
+
+def test_a_run_with_another_observation_layout_is_refused(run_dir, tmp_path):
+    """PolicyController (evaluation, and the VIO through it) refuses a run whose env.json records
+    an observation length this version cannot build, or none, in one line naming the file."""
+    import shutil
+
+    from vo_data.errors import UserError
+    from vo_rl.rl.rollout import PolicyController
+    from vo_rl.vio.policy import PolicyInLoop
+
+    for value in (200, None):
+        run = tmp_path / f"run_{value}"
+        shutil.copytree(run_dir, run)
+        spec = json.loads((run / "env.json").read_text())
+        spec.pop("obs_dim") if value is None else spec.update(obs_dim=value)
+        (run / "env.json").write_text(json.dumps(spec))
+        for make in (PolicyController, PolicyInLoop):
+            with pytest.raises(UserError, match=r"env\.json: obs_dim .*expected 135 or 139"):
+                make(run)
