@@ -234,14 +234,21 @@ def pso(
                                help="Training YAML: splits and env settings (reward, runtime model, schedule) "
                                     "[default: configs/train.yaml, shipped with vo-adapt]."),
     section: str = typer.Option("train", "--section", help="Config section (e.g. `demo`)."),
-    budget: int = typer.Option(120, "--budget", min=2, help="Objective evaluations (each plays the whole split)."),
+    budget: int = typer.Option(120, "--budget", min=2,
+                               help="Objective evaluations (each plays the whole split). Raising it later "
+                                    "continues the smaller run: its evaluations are replayed from the "
+                                    "journal (OUT stem + .evaluations/) and only the new ones are paid for."),
     particles: int = typer.Option(12, "--particles", min=2, help="Swarm size (evaluations per generation)."),
     workers: int = typer.Option(2, "--workers", min=1, help="Processes evaluating a generation in parallel."),
     seed: int = typer.Option(0, "--seed", min=0, help="Seed of the swarm and of the regime schedule."),
     s: float = typer.Option(None, "--s", help="Constraint multiplier (default: the config's env.reward.s)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
-    """Particle swarm optimisation of ONE static (FAST, patch, RANSAC) over the RL reward on a split."""
+    """Particle swarm optimisation of ONE static (FAST, patch, RANSAC) over the RL reward on a split.
+
+    Resumable: every evaluation is journaled beside --out, so a stopped run continues where it
+    stopped, with the same result as an uninterrupted one.
+    """
     from vo_rl.baselines.pso import PSOConfig, optimise_static
 
     cfg = PSOConfig(budget=budget, particles=particles, seed=seed, workers=workers)
@@ -253,7 +260,9 @@ def pso(
     print(f"{out}: fast_threshold {p['fast_threshold']}, patch_size {p['patch_size']}, ransac_px "
           f"{p['ransac_px']:.4f}; mean reward {res['reward']:.4f} (initial swarm best "
           f"{res['initial_swarm']['best_reward']:.4f}) over {res['n_frames']} {split} frames at s = "
-          f"{res['s']:g}, {res['evaluations_unique']} distinct of {res['budget']} evaluations")
+          f"{res['s']:g}, {res['evaluations_unique']} distinct of {res['budget']} evaluations"
+          + (f" ({res['evaluations_replayed']} replayed from {res['journal']})"
+             if res.get("evaluations_replayed") else ""))
 
 
 @app.command()

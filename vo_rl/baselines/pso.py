@@ -21,10 +21,12 @@ The static presets it is compared with live in :mod:`vo_rl.baselines.presets`.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Hashable, Sequence
+from typing import Any, Callable, Hashable, Mapping, Sequence
 
 import nevergrad as ng
 import numpy as np
@@ -87,7 +89,8 @@ class PSOResult:
             (the first ``particles`` evaluations).
         actions: (n, 3) every evaluated action in ask order.
         rewards: (n,) their objective values.
-        n_unique: distinct memoisation keys evaluated (frontend runs actually done).
+        n_unique: distinct memoisation keys the swarm visited (evaluated now or replayed from
+            ``known``).
     """
 
     best_action: np.ndarray
@@ -105,7 +108,9 @@ def _call(objective: Callable[[np.ndarray], float], action: np.ndarray) -> float
 
 def maximize_pso(objective: Callable[[np.ndarray], float], cfg: PSOConfig, *,
                  key: Callable[[np.ndarray], Hashable] | None = None,
-                 progress: Callable[[int, int, float], None] | None = None) -> PSOResult:
+                 progress: Callable[[int, int, float], None] | None = None,
+                 known: Mapping[Hashable, float] | None = None,
+                 evaluated: Callable[[dict[Hashable, float]], None] | None = None) -> PSOResult:
     """Maximise ``objective`` over [-1, 1]^3 with nevergrad's PSO, a generation at a time.
 
     Args:
@@ -115,6 +120,11 @@ def maximize_pso(objective: Callable[[np.ndarray], float], cfg: PSOConfig, *,
         cfg: swarm settings.
         key: memoisation key of an action (e.g. its grid indices); equal keys are evaluated once.
         progress: called after each generation with (evaluations done, budget, best so far).
+        known: objective values already computed, by ``key`` (a journal of an earlier run with the
+            same objective and seed). The swarm's moves depend only on the seed and the values it
+            is told, so replaying them gives the same swarm as computing them again: an interrupted
+            run continues where it stopped, and a larger budget continues a smaller one.
+        evaluated: called after each generation with the values it computed (not the known ones).
 
     Returns:
         The best action seen (the objective is deterministic, so the best evaluation is exact).
@@ -128,7 +138,8 @@ def maximize_pso(objective: Callable[[np.ndarray], float], cfg: PSOConfig, *,
                                             phig=cfg.phig)(parametrization=param, budget=cfg.budget,
                                                            num_workers=cfg.particles)
     key = key or (lambda a: tuple(np.asarray(a, dtype=np.float64).tolist()))
-    cache: dict[Hashable, float] = {}
+    cache: dict[Hashable, float] = dict(known or {})
+    visited: set[Hashable] = set()
     actions: list[np.ndarray] = []
     rewards: list[float] = []
     pool = None
@@ -152,6 +163,9 @@ def maximize_pso(objective: Callable[[np.ndarray], float], cfg: PSOConfig, *,
                 if not math.isfinite(v):
                     raise ValueError(f"objective returned {v} at action {todo[k].tolist()}")
                 cache[k] = v
+            if evaluated is not None and todo:
+                evaluated({k: cache[k] for k in todo})
+            visited.update(keys)
             for c, a, k in zip(cands, acts, keys):
                 optimizer.tell(c, -cache[k])  # nevergrad minimises
                 actions.append(a)
@@ -166,7 +180,7 @@ def maximize_pso(objective: Callable[[np.ndarray], float], cfg: PSOConfig, *,
     init = r[: cfg.particles]
     return PSOResult(best_action=actions[best], best_reward=float(r[best]),
                      initial_best_reward=float(init.max()), initial_mean_reward=float(init.mean()),
-                     actions=np.stack(actions), rewards=r, n_unique=len(cache))
+                     actions=np.stack(actions), rewards=r, n_unique=len(visited))
 
 
 # --------------------------------------------------------------------------------------------
@@ -216,12 +230,69 @@ def grid_key(action: np.ndarray) -> tuple[int, int, int]:
     return index_from_action(action)
 
 
+class EvaluationJournal:
+    """The objective values a PSO run computed, kept beside its result so that the run resumes.
+
+    ``<out stem>.evaluations/journal.jsonl``: a header line with the request's key (everything the
+    values depend on: data and its fingerprint, split, s, env settings, swarm size and seed; not the
+    budget), then one line per evaluated grid point, ``{"grid": [i, j, k], "reward": r}``. It is
+    rewritten atomically after each generation, so a kill leaves the last complete generation. A
+    journal of another request is ignored and replaced. The folder carries the writer lock: two PSO
+    runs into the same ``--out`` are refused rather than mixed.
+    """
+
+    NAME = "journal.jsonl"
+
+    def __init__(self, folder: Path, request_key: str) -> None:
+        self.folder = folder
+        self.path = folder / self.NAME
+        self.request_key = request_key
+        self.values: dict[Hashable, float] = {}
+
+    @staticmethod
+    def folder_of(out: Path) -> Path:
+        return out.with_suffix(".evaluations")
+
+    def load(self) -> dict[Hashable, float]:
+        """The values of this request already in the journal (none for another request)."""
+        self.values = {}
+        try:
+            lines = self.path.read_text().splitlines()
+        except FileNotFoundError:
+            return {}
+        except OSError as e:
+            raise UserError(f"{self.path}: cannot read the PSO journal ({e.strerror}); expected a "
+                            "readable file (or delete it to start over)") from None
+        try:
+            head = json.loads(lines[0]) if lines else {}
+            if head.get("request") != self.request_key:
+                return {}
+            for line in lines[1:]:
+                row = json.loads(line)
+                self.values[tuple(int(i) for i in row["grid"])] = float(row["reward"])
+        except (ValueError, KeyError, TypeError, AttributeError):
+            raise UserError(f"{self.path}: not a PSO journal (a line is not "
+                            '{"grid": [i, j, k], "reward": r}); expected the file vo-rl pso writes '
+                            "(or delete it to start over)") from None
+        return dict(self.values)
+
+    def add(self, values: Mapping[Hashable, float]) -> None:
+        """Record a generation's values (the whole journal is rewritten atomically)."""
+        self.values.update(values)
+        lines = [json.dumps({"request": self.request_key, "producer": f"vo-adapt {__version__}"})]
+        lines += [json.dumps({"grid": [int(i) for i in k], "reward": v}) for k, v in self.values.items()]
+        atomic.write_text(self.path, "\n".join(lines) + "\n")
+
+
 def optimise_static(stores: Sequence[str], config: str, section: str, split: str, s: float | None,
                     pso: PSOConfig, out: str | Path, *, progress: bool = True) -> dict[str, Any]:
     """``vo-rl pso``: PSO of one static parameter set on ``split``; writes the result YAML.
 
     A rerun whose ``out`` already answers the same request (data, split, s, budget, swarm, seed,
-    env settings) returns that result without optimising again.
+    env settings) returns that result without optimising again. Every value computed is kept in
+    :class:`EvaluationJournal` beside ``out``: a run that was stopped continues where it stopped,
+    and a rerun with a larger ``--budget`` replays the smaller run's evaluations and pays only for
+    the new ones (the swarm is the same either way).
 
     Args:
         stores: stores holding the split.
@@ -234,8 +305,6 @@ def optimise_static(stores: Sequence[str], config: str, section: str, split: str
     Returns:
         The mapping written to ``out``.
     """
-
-
     out = Path(out)
     if out.suffix not in (".yaml", ".yml"):
         raise UserError(f"--out {out}: expected a .yaml path")
@@ -255,6 +324,17 @@ def optimise_static(stores: Sequence[str], config: str, section: str, split: str
         done = read_yaml_mapping(out)
         if all(done.get(k) == v for k, v in request.items()):
             return done
+    folder = EvaluationJournal.folder_of(out)
+    with lock.writer_lock(folder, "PSO journal folder"):
+        return _optimise(refs, request, env_cfg, pso, out, folder, config, section, progress)
+
+
+def _optimise(refs: Sequence[Any], request: dict[str, Any], env_cfg: Any, pso: PSOConfig, out: Path,
+              folder: Path, config: str, section: str, progress: bool) -> dict[str, Any]:
+    key = {k: v for k, v in request.items() if k != "budget"}
+    journal = EvaluationJournal(folder, hashlib.sha256(
+        json.dumps(key, sort_keys=True, default=str).encode()).hexdigest())
+    known = journal.load()
     objective = TrainingReward(tuple(refs), env_cfg, pso.seed)
     cb = None
     bar = None
@@ -265,7 +345,7 @@ def optimise_static(stores: Sequence[str], config: str, section: str, split: str
     try:
         if bar is not None:
             bar.start()
-        res = maximize_pso(objective, pso, key=grid_key, progress=cb)
+        res = maximize_pso(objective, pso, key=grid_key, progress=cb, known=known, evaluated=journal.add)
     finally:
         if bar is not None:
             bar.stop()
@@ -278,6 +358,8 @@ def optimise_static(stores: Sequence[str], config: str, section: str, split: str
         "reward": res.best_reward,
         "initial_swarm": {"best_reward": res.initial_best_reward, "mean_reward": res.initial_mean_reward},
         **request, "workers": pso.workers, "evaluations_unique": res.n_unique,
+        "evaluations_replayed": len(set(known) & {grid_key(a) for a in res.actions}),
+        "journal": str(journal.path),
         "n_frames": int(sum(r.n_frames for r in refs)), "config": f"{config}:{section}",
         "optimizer": f"nevergrad {ng.__version__} ConfiguredPSO(omega={pso.omega:.4f}, "
                      f"phip={pso.phip:.4f}, phig={pso.phig:.4f})",

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import fcntl
+import os
+
 import numpy as np
 import pytest
 
@@ -142,3 +145,107 @@ def test_pso_on_fixture_data_improves_the_training_reward(tmp_path):
     refs = resolve_split([store], tc.splits, "train")
     again = mean_reward(play(refs, env_cfg, 0, StaticController(res["frontend_params"])))
     assert again == pytest.approx(res["reward"], abs=1e-12)
+
+
+def test_pso_replays_known_values_and_continues_a_smaller_budget():
+    """Told the values of a 24-evaluation run, a 48-evaluation run computes only the new points and
+    ends where a fresh 48-evaluation run ends (the swarm depends on the seed and the values only)."""
+    key = lambda a: tuple(np.round(np.asarray(a) * 4).astype(int).tolist())  # noqa: E731
+    journal: dict = {}
+    small = maximize_pso(neg_sphere, PSOConfig(budget=24, particles=6, seed=5, workers=1), key=key,
+                         evaluated=journal.update)
+    calls = []
+
+    def counted(a):
+        calls.append(key(a))
+        return neg_sphere(a)
+
+    big = maximize_pso(counted, PSOConfig(budget=48, particles=6, seed=5, workers=1), key=key,
+                       known=dict(journal), evaluated=journal.update)
+    fresh = maximize_pso(neg_sphere, PSOConfig(budget=48, particles=6, seed=5, workers=1), key=key)
+    np.testing.assert_array_equal(big.actions, fresh.actions)
+    np.testing.assert_array_equal(big.actions[:24], small.actions)
+    assert big.best_reward == fresh.best_reward
+    assert calls and not set(calls) & {key(a) for a in small.actions}  # nothing computed twice
+    assert len(calls) == fresh.n_unique - small.n_unique == len(journal) - small.n_unique
+
+
+def _fixture_pso(tmp_path):
+    import yaml
+    from conftest import make_fixture_store
+
+    store = make_fixture_store(tmp_path / "data", trajectories=2, frames=8, size=64)
+    cfg = tmp_path / "train.yaml"
+    cfg.write_text(yaml.safe_dump({"train": {
+        "splits": {"train": ["*/P000"], "test": ["*/P001"]},
+        "env": {"loader": {"schedule": {"min_hold": 3, "max_hold": 6}}}}}))
+    return store, str(cfg)
+
+
+def test_a_stopped_pso_run_continues_from_its_journal(tmp_path, monkeypatch):
+    """`vo-rl pso` stopped mid-run (the objective raises in the third generation) resumes from its
+    journal: the rerun computes only what was not journaled and writes the same result as an
+    uninterrupted run; a larger budget continues it; another request's journal is not used."""
+    from vo_rl.baselines import pso as P
+
+    store, cfg = _fixture_pso(tmp_path)
+    real = P.TrainingReward.__call__
+    calls = []
+
+    def counted(self, action):
+        calls.append(P.grid_key(action))
+        if fail_after[0] is not None and len(calls) > fail_after[0]:
+            raise KeyboardInterrupt
+        return real(self, action)
+
+    monkeypatch.setattr(P.TrainingReward, "__call__", counted)
+    run = lambda out, budget, seed=0: P.optimise_static(  # noqa: E731
+        [store], cfg, "train", "train", 3.0, PSOConfig(budget=budget, particles=4, seed=seed, workers=1),
+        tmp_path / out, progress=False)
+    fail_after = [None]
+    fresh = run("fresh.yaml", 16)
+    n_fresh = len(calls)
+    calls.clear()
+    fail_after[0] = 9  # some generations journaled, the one computing the 10th value interrupted
+    with pytest.raises(KeyboardInterrupt):
+        run("stopped.yaml", 16)
+    assert not (tmp_path / "stopped.yaml").exists()  # no result that looks complete
+    journaled = len((tmp_path / "stopped.evaluations" / "journal.jsonl").read_text().splitlines()) - 1
+    assert 0 < journaled < n_fresh
+    calls.clear()
+    fail_after[0] = None
+    resumed = run("stopped.yaml", 16)
+    assert len(calls) == n_fresh - journaled
+    for k in ("params", "action", "reward", "initial_swarm", "evaluations_unique"):
+        assert resumed[k] == fresh[k], k
+    assert resumed["evaluations_replayed"] == journaled
+    # a larger budget pays only for the points the smaller run did not visit
+    calls.clear()
+    bigger = run("stopped.yaml", 24)
+    assert bigger["budget"] == 24 and bigger["reward"] >= fresh["reward"]
+    assert len(calls) == bigger["evaluations_unique"] - fresh["evaluations_unique"]
+    # another seed is another request: the journal is replaced, nothing replayed
+    calls.clear()
+    other = run("stopped.yaml", 8, seed=1)
+    assert other["evaluations_replayed"] == 0 and len(calls) == other["evaluations_unique"]
+
+
+def test_a_second_pso_into_the_same_out_is_refused(tmp_path):
+    from vo_data import lock
+    from vo_rl.baselines import pso as P
+
+    store, cfg = _fixture_pso(tmp_path)
+    folder = tmp_path / "pso.evaluations"
+    folder.mkdir()
+    # another writer's lock: its own open file description (writer_lock is re-entrant within a
+    # process, flock on a second open is not)
+    fd = os.open(folder / lock.LOCK_NAME, os.O_RDWR | os.O_CREAT)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(lock.LockedError, match="pso.evaluations"):
+            P.optimise_static([store], cfg, "train", "train", 3.0,
+                              PSOConfig(budget=4, particles=2, seed=0, workers=1), tmp_path / "pso.yaml",
+                              progress=False)
+    finally:
+        os.close(fd)
+    assert not (tmp_path / "pso.yaml").exists()
