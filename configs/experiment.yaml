@@ -37,10 +37,10 @@ train:
 s1:
   env: {reward: {s: 1.0}}
 s3:
-  # the goal is stated at s = 3: 5 x the transitions (200 updates). The third run trained to
+  # the goal is stated at s = 3: 8 x the transitions (320 updates). The third run trained to
   # 61 440 (as the second, so that the two differ only in the observation), was evaluated there
-  # (the RL_61440 rows) and resumed to 102 400 (results/experiment/NOTES.md)
-  total_steps: 102400
+  # (the RL_61440 rows), resumed to 102 400 (RL_102400) and to 163 840 (results/experiment/NOTES.md)
+  total_steps: 163840
   env: {reward: {s: 3.0}}
 
 # Smoke-test size: a few PPO updates, seconds each (the whole --tiny pipeline: 456 s at load 17).
@@ -78,7 +78,7 @@ pipeline:
   # PSO per s, raised until it is within 0.5 % of the training grid's best static (issue 14):
   pso:
     1: {budget: 40, particles: 8}      # +2.4 % over the grid's best at s = 1 (headroom_train)
-    3: {budget: 120, particles: 12}    # 40 evaluations gave -18.9 % at s = 3, 120 give -0.56 %
+    3: {budget: 200, particles: 12}    # 40 evaluations gave -18.9 % at s = 3, 120 gave -0.56 %
   # PPO starts at PSO's setting of its s ('' = SB3's start, the action space's centre: at s = 3 the
   # first run's policies never left its expensive centre in 20 480 transitions, docs/experiment.md)
   rl_init: pso

@@ -171,6 +171,13 @@ def steps(p: dict) -> list[tuple[str, list[str]]]:
                  *[a for s in s_values for a in ("--pso", pso_path(p, s))],
                  "--headroom", f"{results}/headroom_train", "--headroom", f"{results}/headroom",
                  "--command", p.get("command", "python pipelines/experiment.py")]))
+    # After the report, so the step numbers above stay those the notes cite.
+    out.append(("Diagnostic: the same evaluation on the training split (what of the training scores "
+                "carries to unseen scenes)",
+                ["vo-rl", "evaluate", *data, "--split", "train", *policies, "--policy", "static:openvins",
+                 "--rates", *map(str, rates), "--s", *map(lambda v: f"{v:g}", s_values), "--config", cfg,
+                 "--out", f"{results}/evaluation_train", "--workers", workers, "--bold-among", "RL", "PSO",
+                 "--quiet"]))
     return out
 
 

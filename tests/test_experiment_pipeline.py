@@ -121,7 +121,11 @@ def test_steps_read_what_earlier_steps_write():
             assert inputs and all(x in written for x in inputs)
             assert sum(a == "--run" for a in argv) == len(p["s"]) * len(p["rl_seeds"])
     names = [argv[1] for _, argv in steps]
-    assert names.count("headroom") == 2 and names[-3:] == ["evaluate", "probe", "report"]
+    assert names.count("headroom") == 2 and names[-4:] == ["evaluate", "probe", "report", "evaluate"]
+    # the test split is what the report collects; the training split comes after it, as a diagnostic
+    splits = [argv[argv.index("--split") + 1] for _, argv in steps if argv[1] == "evaluate"]
+    outs = [argv[argv.index("--out") + 1] for _, argv in steps if argv[1] == "evaluate"]
+    assert splits == ["test", "train"] and len(set(outs)) == 2
 
 
 def _section_s(p: dict, argv: list[str]) -> float:
@@ -133,7 +137,7 @@ def test_pso_budget_per_s_and_the_policies_start():
     mod = _pipeline()
     p = mod.settings(False)
     assert p["rl_init"] == "pso"
-    assert mod.pso_budget(p, 1.0) == (40, 8) and mod.pso_budget(p, 3.0) == (120, 12)
+    assert mod.pso_budget(p, 1.0) == (40, 8) and mod.pso_budget(p, 3.0) == (200, 12)
     assert mod.pso_budget(mod.settings(True), 3.0) == (4, 2)  # one entry for every s
     with pytest.raises(SystemExit, match="no entry for s = 2"):
         mod.pso_budget(p, 2.0)
