@@ -233,19 +233,18 @@ def grid_key(action: np.ndarray) -> tuple[int, int, int]:
 class EvaluationJournal:
     """The objective values a PSO run computed, kept beside its result so that the run resumes.
 
-    ``<out stem>.evaluations/journal.jsonl``: a header line with the request's key (everything the
-    values depend on: data and its fingerprint, split, s, env settings, swarm size and seed; not the
-    budget), then one line per evaluated grid point, ``{"grid": [i, j, k], "reward": r}``. It is
-    rewritten atomically after each generation, so a kill leaves the last complete generation. A
-    journal of another request is ignored and replaced. The folder carries the writer lock: two PSO
-    runs into the same ``--out`` are refused rather than mixed.
+    ``<out stem>.evaluations/<key>.jsonl``, one file per request; ``<key>`` is the first 16 hex
+    digits of the request's key (everything the values depend on: data and its fingerprint, split,
+    s, env settings, swarm size and seed; not the budget). A header line holds the whole key, then
+    one line per evaluated grid point, ``{"grid": [i, j, k], "reward": r}``. It is rewritten
+    atomically after each generation, so a kill leaves the last complete generation. Journals of
+    other requests (another seed or swarm size) stay beside it, untouched. The folder carries the
+    writer lock: two PSO runs into the same ``--out`` are refused rather than mixed.
     """
-
-    NAME = "journal.jsonl"
 
     def __init__(self, folder: Path, request_key: str) -> None:
         self.folder = folder
-        self.path = folder / self.NAME
+        self.path = folder / f"{request_key[:16]}.jsonl"
         self.request_key = request_key
         self.values: dict[Hashable, float] = {}
 
@@ -254,7 +253,7 @@ class EvaluationJournal:
         return out.with_suffix(".evaluations")
 
     def load(self) -> dict[Hashable, float]:
-        """The values of this request already in the journal (none for another request)."""
+        """The values of this request already journaled."""
         self.values = {}
         try:
             lines = self.path.read_text().splitlines()

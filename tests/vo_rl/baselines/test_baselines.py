@@ -210,7 +210,8 @@ def test_a_stopped_pso_run_continues_from_its_journal(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         run("stopped.yaml", 16)
     assert not (tmp_path / "stopped.yaml").exists()  # no result that looks complete
-    journaled = len((tmp_path / "stopped.evaluations" / "journal.jsonl").read_text().splitlines()) - 1
+    (journal,) = (tmp_path / "stopped.evaluations").glob("*.jsonl")
+    journaled = len(journal.read_text().splitlines()) - 1
     assert 0 < journaled < n_fresh
     calls.clear()
     fail_after[0] = None
@@ -224,10 +225,12 @@ def test_a_stopped_pso_run_continues_from_its_journal(tmp_path, monkeypatch):
     bigger = run("stopped.yaml", 24)
     assert bigger["budget"] == 24 and bigger["reward"] >= fresh["reward"]
     assert len(calls) == bigger["evaluations_unique"] - fresh["evaluations_unique"]
-    # another seed is another request: the journal is replaced, nothing replayed
+    assert resumed["journal"] == bigger["journal"] == str(journal)
+    # another seed is another request: its own journal, nothing replayed, the first one kept
     calls.clear()
     other = run("stopped.yaml", 8, seed=1)
     assert other["evaluations_replayed"] == 0 and len(calls) == other["evaluations_unique"]
+    assert other["journal"] != str(journal) and journal.is_file()
 
 
 def test_a_second_pso_into_the_same_out_is_refused(tmp_path):
