@@ -78,7 +78,9 @@ pipeline:
   # PSO per s, raised until it is within 0.5 % of the training grid's best static (issue 14):
   pso:
     1: {budget: 40, particles: 8}      # +2.4 % over the grid's best at s = 1 (headroom_train)
-    3: {budget: 200, particles: 12}    # 40 evaluations gave -18.9 % at s = 3, 120 gave -0.56 %
+    # s = 3: 40 evaluations gave -18.9 %, 120 -0.56 %, 200 the same (12 particles collapse on
+    # FAST 0); 24 particles x 10 generations find FAST 15, patch 17, RANSAC 0: +2.57 % (NOTES.md)
+    3: {budget: 240, particles: 24}
   # PPO starts at PSO's setting of its s ('' = SB3's start, the action space's centre: at s = 3 the
   # first run's policies never left its expensive centre in 20 480 transitions, docs/experiment.md)
   rl_init: pso

@@ -137,7 +137,7 @@ def test_pso_budget_per_s_and_the_policies_start():
     mod = _pipeline()
     p = mod.settings(False)
     assert p["rl_init"] == "pso"
-    assert mod.pso_budget(p, 1.0) == (40, 8) and mod.pso_budget(p, 3.0) == (200, 12)
+    assert mod.pso_budget(p, 1.0) == (40, 8) and mod.pso_budget(p, 3.0) == (240, 24)
     assert mod.pso_budget(mod.settings(True), 3.0) == (4, 2)  # one entry for every s
     with pytest.raises(SystemExit, match="no entry for s = 2"):
         mod.pso_budget(p, 2.0)
