@@ -1,19 +1,19 @@
 method: PSO
 params:
-  fast_threshold: 0
-  patch_size: 15
-  ransac_px: 3.0
+  fast_threshold: 15
+  patch_size: 17
+  ransac_px: 0.0
 action:
+- -0.8525360608504216
+- -0.24366128554658076
 - -1.0
-- -0.3069436307369063
-- 1.0
-reward: 1.4754916733132135
+reward: 1.5218994821319327
 initial_swarm:
   best_reward: 0.9564064869767533
-  mean_reward: -3.762357302455662
+  mean_reward: -4.03663414791291
 s: 3.0
-budget: 120
-particles: 12
+budget: 240
+particles: 24
 seed: 0
 data:
 - /work/exp/data/experiment/store_10hz.zarr
@@ -86,7 +86,9 @@ env:
     prefetch: true
 data_fingerprint: 84f85900a94a1d035c2c5354006e08ab864d14bbee829b3ab0d6e6660a6e9603
 workers: 2
-evaluations_unique: 108
+evaluations_unique: 189
+evaluations_replayed: 0
+journal: results/experiment/pso_s3.evaluations/0b75aaa13ff762c5.jsonl
 n_frames: 824
 config: configs/experiment.yaml:s3
 optimizer: nevergrad 1.0.12 ConfiguredPSO(omega=0.7213, phip=1.1931, phig=1.1931)

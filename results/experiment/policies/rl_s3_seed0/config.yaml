@@ -1,4 +1,4 @@
-total_steps: 102400
+total_steps: 163840
 n_envs: 2
 seed: 0
 device: auto
