@@ -111,26 +111,32 @@ def test_dataset_presets_from_configs():
         assert (p.fast_threshold, p.patch_size, p.ransac_px) == (fast, 15, 2.0), name
 
 
+def _fixture_pso(tmp_path, frames: int = 8):
+    """A fixture store of two 64 px trajectories and a config whose training split is P000."""
+    import yaml
+    from conftest import make_fixture_store
+
+    store = make_fixture_store(tmp_path / "data", trajectories=2, frames=frames, size=64)
+    cfg = tmp_path / "train.yaml"
+    cfg.write_text(yaml.safe_dump({"train": {
+        "splits": {"train": ["*/P000"], "test": ["*/P001"]},
+        "env": {"loader": {"schedule": {"min_hold": 3, "max_hold": 6}}}}}))
+    return store, str(cfg)
+
+
 def test_pso_on_fixture_data_improves_the_training_reward(tmp_path):
     """`vo-rl pso` end to end on a fixture store: the result beats its initial swarm."""
     import subprocess
     import sys
-
-    import yaml
-    from conftest import make_fixture_store
 
     from vo_rl.baselines.presets import load_pso_result
     from vo_rl.rl.rollout import StaticController, mean_reward, play
     from vo_rl.rl.train import load_train_config
     from vo_rl.streams.splits import resolve_split
 
-    store = make_fixture_store(tmp_path / "data", trajectories=2, frames=12, size=64)
-    cfg = tmp_path / "train.yaml"
-    cfg.write_text(yaml.safe_dump({"train": {
-        "splits": {"train": ["*/P000"], "test": ["*/P001"]},
-        "env": {"loader": {"schedule": {"min_hold": 3, "max_hold": 6}}}}}))
+    store, cfg = _fixture_pso(tmp_path, frames=12)
     out = tmp_path / "pso.yaml"
-    proc = subprocess.run([sys.executable, "-m", "vo_rl.cli", "pso", "--data", store, "--config", str(cfg),
+    proc = subprocess.run([sys.executable, "-m", "vo_rl.cli", "pso", "--data", store, "--config", cfg,
                            "--out", str(out), "--budget", "30", "--particles", "6", "--workers", "1",
                            "--seed", "0", "--s", "3", "--quiet"], capture_output=True, text=True,
                           timeout=600)
@@ -168,18 +174,6 @@ def test_pso_replays_known_values_and_continues_a_smaller_budget():
     assert big.best_reward == fresh.best_reward
     assert calls and not set(calls) & {key(a) for a in small.actions}  # nothing computed twice
     assert len(calls) == fresh.n_unique - small.n_unique == len(journal) - small.n_unique
-
-
-def _fixture_pso(tmp_path):
-    import yaml
-    from conftest import make_fixture_store
-
-    store = make_fixture_store(tmp_path / "data", trajectories=2, frames=8, size=64)
-    cfg = tmp_path / "train.yaml"
-    cfg.write_text(yaml.safe_dump({"train": {
-        "splits": {"train": ["*/P000"], "test": ["*/P001"]},
-        "env": {"loader": {"schedule": {"min_hold": 3, "max_hold": 6}}}}}))
-    return store, str(cfg)
 
 
 def test_a_stopped_pso_run_continues_from_its_journal(tmp_path, monkeypatch):
