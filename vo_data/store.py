@@ -37,7 +37,6 @@ STORE is a local path or any URL zarr accepts (fsspec: ``s3://``, ``gs://``, ``m
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import warnings
 from concurrent.futures import Future, Executor
@@ -51,6 +50,7 @@ import zarr.errors
 from zarr.core.sync import sync
 
 from vo_data import __version__, lock
+from vo_data.config import json_digest
 from vo_data.errors import UserError
 
 #: 2: every chunk carries a crc32c checksum (:data:`CHECKSUM`), and real camera + IMU sequences
@@ -531,7 +531,7 @@ def array_fingerprint(group: zarr.Group, name: str) -> str | None:
     except KeyError:
         return None
     attrs = {k: v for k, v in arr.attrs.asdict().items() if k != "complete"}
-    return hashlib.sha256(json.dumps(attrs, sort_keys=True, default=str).encode()).hexdigest()
+    return json_digest(attrs)
 
 
 def write_frames(arr: zarr.Array, start: int, data: np.ndarray) -> None:

@@ -21,7 +21,6 @@ The static presets it is compared with live in :mod:`vo_rl.baselines.presets`.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 from dataclasses import dataclass, field
@@ -33,7 +32,7 @@ import numpy as np
 
 from vo_data import atomic, lock
 from vo_data import store as vstore
-from vo_data.config import check_range, config_to_dict, read_yaml_mapping
+from vo_data.config import check_range, config_to_dict, json_digest, read_yaml_mapping
 from vo_data.errors import UserError
 from vo_data.pool import process_pool
 from vo_data.progress import progress_bar
@@ -331,8 +330,7 @@ def optimise_static(stores: Sequence[str], config: str, section: str, split: str
 def _optimise(refs: Sequence[Any], request: dict[str, Any], env_cfg: Any, pso: PSOConfig, out: Path,
               folder: Path, config: str, section: str, progress: bool) -> dict[str, Any]:
     key = {k: v for k, v in request.items() if k != "budget"}
-    journal = EvaluationJournal(folder, hashlib.sha256(
-        json.dumps(key, sort_keys=True, default=str).encode()).hexdigest())
+    journal = EvaluationJournal(folder, json_digest(key))
     known = journal.load()
     objective = TrainingReward(tuple(refs), env_cfg, pso.seed)
     cb = None

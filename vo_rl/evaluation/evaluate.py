@@ -46,7 +46,7 @@ import torch
 
 from vo_data import atomic, lock
 from vo_data import store as vstore
-from vo_data.config import check_range, config_to_dict, load_config, read_yaml_mapping
+from vo_data.config import check_range, config_to_dict, json_digest, load_config, read_yaml_mapping
 from vo_data.errors import UserError
 from vo_data.pool import run_jobs
 from vo_rl import __version__
@@ -311,7 +311,7 @@ def job_key(method: MethodSpec, s: float, rate_hz: float, refs: Sequence[Any], e
         enc = json.loads((Path(method.run_dir) / "env.json").read_text()).get("encoder_id")
         arrays += [embed_path(enc, r) for r in regimes] if enc else []
     payload["data"] = data_fingerprint(refs, arrays)
-    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()
+    return json_digest(payload)
 
 
 def run_job(job: Job, progress: Callable[[int], None] | None = None) -> str:

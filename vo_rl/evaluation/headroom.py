@@ -58,7 +58,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import hashlib
 import io
 import itertools
 import json
@@ -73,7 +72,7 @@ import numpy as np
 
 from vo_data import atomic, lock, pool
 from vo_data import store as vstore
-from vo_data.config import config_to_dict, read_yaml_mapping
+from vo_data.config import config_to_dict, json_digest, read_yaml_mapping
 from vo_data.errors import UserError
 from vo_data.regimes import Regime
 from vo_rl import __version__
@@ -280,7 +279,7 @@ def make_job(params: FrontendParams, name: str, kind: str, rate_hz: float, refs:
     payload = {"params": dataclasses.asdict(params), "rate_hz": float(rate_hz),
                "refs": [dataclasses.asdict(r) for r in refs], "env": play_settings(env), "seed": int(seed),
                "version": __version__, "data": data if data is not None else data_key(refs, env_cfg)}
-    key = hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()
+    key = json_digest(payload)
     rate = "pooled-" + "-".join(sorted({_fmt_num(r.rate_hz) for r in refs})) if rate_hz == POOLED else _fmt_num(rate_hz)
     path = out / "jobs" / f"{point_label(params)}__{rate}hz.npz"
     return Job(params=params, name=name, kind=kind, rate_hz=float(rate_hz), refs=tuple(refs),

@@ -10,12 +10,11 @@ frame index the privileged critic sees.
 from __future__ import annotations
 
 import fnmatch
-import hashlib
-import json
 from dataclasses import dataclass
 from typing import Any, Sequence
 
 from vo_data import store as vstore
+from vo_data.config import json_digest
 from vo_data.errors import UserError
 from vo_data.regimes import Regime
 
@@ -139,7 +138,7 @@ def data_fingerprint(refs: Sequence[TrajRef], arrays: Sequence[str]) -> str:
                       "schema_version": roots[r.store].attrs.get("schema_version"),
                       "stages": [s for s in group.attrs.get("stages", []) if s.get("name") != "embed"],
                       "arrays": {a: vstore.array_fingerprint(group, a) for a in arrays}})
-    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
+    return json_digest(parts)
 
 
 def describe_trajectory(store: str, key: str, offset: int, regimes: Sequence[Regime],
