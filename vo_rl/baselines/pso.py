@@ -242,7 +242,6 @@ class EvaluationJournal:
     """
 
     def __init__(self, folder: Path, request_key: str) -> None:
-        self.folder = folder
         self.path = folder / f"{request_key[:16]}.jsonl"
         self.request_key = request_key
         self.values: dict[Hashable, float] = {}

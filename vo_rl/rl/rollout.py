@@ -40,7 +40,6 @@ class PolicyController:
     needs_obs = True
 
     def __init__(self, run_dir: str | Path) -> None:
-
         model, env_json = load_run(run_dir, device="cpu")
         self.actor = DeterministicActor(model.policy).eval()
         self.encoder, self.encoder_id = load_encoder(Path(run_dir) / env_json.get("encoder_dir", "encoder"))

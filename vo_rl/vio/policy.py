@@ -94,9 +94,9 @@ class PolicyInLoop:
         run = Path(run_dir)
         if not (run / "env.json").is_file():
             raise UserError(f"--policy {run_dir}: no env.json; expected a run directory written by `vo-rl train`")
-        env_json = json.loads((run / "env.json").read_text())
         torch.set_num_threads(1)  # one core for the policy, as in evaluation
         self.controller = PolicyController(run)  # refuses an observation layout it cannot build
+        env_json = self.controller.env_json
         env = load_config(venv.EnvConfig, env_json.get("env") or {}, str(run / "env.json"))
         self.num_pts = env.frontend.num_pts
         # the budget load of the frontend state is relative to one decision step of K updates here
