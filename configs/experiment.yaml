@@ -84,9 +84,9 @@ pipeline:
   # PPO starts at PSO's setting of its s ('' = SB3's start, the action space's centre: at s = 3 the
   # first run's policies never left its expensive centre in 20 480 transitions, docs/experiment.md)
   rl_init: pso
-  headroom_grid: ""            # test split: "" = vo-rl headroom's default 120-point grid
+  headroom_grid: ""            # test split: "" = vo-rl headroom's default 150-point grid
   # training split (PSO's check): 5 x 3 x 3 = 45 points, a third of the default's cost
-  headroom_train_grid: "10,20,40,80,160:11,15,21:0.99,2.01,3.0"
+  headroom_train_grid: "10,20,40,80,160:11,15,21:0,0.99,2.01,3.0"
   headroom_rates_hz: [20]      # the goal is stated at 20 Hz
   workers: 2
   data_dir: data/experiment

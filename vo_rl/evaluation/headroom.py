@@ -88,12 +88,15 @@ from vo_rl.scoring import params as grid
 from vo_rl.scoring.reward import RewardConfig, budget_terms
 from vo_rl.streams.splits import data_fingerprint, resolve_split
 
-#: Default coarse grid (6 x 5 x 4 = 120 points), every value on the paper's action grid
+#: Default coarse grid (6 x 5 x 5 = 150 points), every value on the paper's action grid
 #: (:mod:`vo_rl.scoring.params`): FAST thresholds log-spaced around OpenVINS's 20, patch sizes
-#: 7..31 px around its 15, RANSAC thresholds at grid indices 40, 57, 81, 99 (0.49, 0.99, 2.01, 3 px).
+#: 7..31 px around its 15, RANSAC thresholds at grid indices 0, 40, 57, 81, 99 (0, 0.49, 0.99,
+#: 2.01, 3 px). Index 0 is the action space's bound, 0 px: OpenCV's fallback threshold, so no
+#: track is rejected (a distinct mode that PSO found at s = 3; without it the grid's "best static"
+#: misses it).
 DEFAULT_FAST = (5, 10, 20, 40, 80, 160)
 DEFAULT_PATCH = (7, 11, 15, 21, 31)
-DEFAULT_RANSAC = tuple(float(grid.RANSAC_PX[i]) for i in (40, 57, 81, 99))
+DEFAULT_RANSAC = tuple(float(grid.RANSAC_PX[i]) for i in (0, 40, 57, 81, 99))
 
 #: s-independent per-update columns a job keeps (float64; NaN where a record holds None).
 COLUMNS = ("split_index", "frame", "n_features", "epe_px_mean", "coverage", "feature_age_mean",
@@ -139,7 +142,7 @@ def product_grid(fast: Sequence[int], patch: Sequence[int], ransac: Sequence[flo
 
 
 def default_grid() -> list[FrontendParams]:
-    """The default 120-point coarse grid (:data:`DEFAULT_FAST` x :data:`DEFAULT_PATCH` x :data:`DEFAULT_RANSAC`)."""
+    """The default 150-point coarse grid (:data:`DEFAULT_FAST` x :data:`DEFAULT_PATCH` x :data:`DEFAULT_RANSAC`)."""
     return product_grid(DEFAULT_FAST, DEFAULT_PATCH, DEFAULT_RANSAC)
 
 
@@ -208,7 +211,7 @@ class HeadroomConfig:
         split: "test" or "train".
         rates_hz: rates scored (each needs trajectories of that rate in the split).
         s: constraint multipliers scored.
-        grid: ``--grid`` spec (:func:`parse_grid`; empty: the default 120-point grid).
+        grid: ``--grid`` spec (:func:`parse_grid`; empty: the default 150-point grid).
         references: static presets scored for scale (``static:NAME`` specs without the prefix).
         seed: regime-schedule seed, the same for every grid point.
         config, section: train.yaml for the splits and env settings (default: built-in defaults).

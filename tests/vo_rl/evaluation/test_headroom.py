@@ -258,7 +258,8 @@ def test_parse_grid_default_and_forms(tmp_path):
     from vo_rl.scoring.params import on_grid
 
     g = default_grid()
-    assert len(g) == 6 * 5 * 4 and all(on_grid(p) for p in g)
+    assert len(g) == 6 * 5 * 5 and all(on_grid(p) for p in g)
+    assert min(p.ransac_px for p in g) == 0.0  # the no-rejection bound of the action space
     assert len(parse_grid("10,20:15:1.0,2.0")) == 4
     y = tmp_path / "g.yaml"
     y.write_text(yaml.safe_dump({"grid": {"fast_threshold": [10], "patch_size": [7, 9], "ransac_px": [1.0],
