@@ -79,6 +79,46 @@ def _plan(refs, enc_dir: str, enc_id: str, actions: np.ndarray, seed: int) -> li
     return plan
 
 
+class ChunkLoads:
+    """Records every chunk the loader reads (``ChunkReader._load``: the prefetch thread's work)
+    while active; :meth:`replay_cpu` then reads the same chunks again, one at a time in this thread,
+    and returns the process CPU time per array (``flow_px``, ``images``, ...). Replayed rather than
+    timed in place because zarr decodes on its own threads, next to the stepping thread."""
+
+    def __init__(self) -> None:
+        self.loads: list = []
+
+    def __enter__(self) -> "ChunkLoads":
+        from vo_data.store import ChunkReader
+
+        self._orig = orig = ChunkReader._load
+        loads = self.loads
+
+        def recorded(reader, k):
+            loads.append((reader._array, k))
+            return orig(reader, k)
+
+        ChunkReader._load = recorded
+        return self
+
+    def __exit__(self, *exc) -> None:
+        from vo_data.store import ChunkReader
+
+        ChunkReader._load = self._orig
+
+    def replay_cpu(self) -> dict[str, float]:
+        from vo_data.store import read_chunk
+
+        cpu: dict[str, float] = {}
+        for arr, k in self.loads:
+            parts = arr.path.split("/")
+            key = next((p for p in ("embed", "images") if p in parts), parts[-1])
+            c0 = time.process_time()
+            read_chunk(arr, k)
+            cpu[key] = cpu.get(key, 0.0) + time.process_time() - c0
+        return cpu
+
+
 def bench_env(store: str, enc_dir: str, enc_id: str, steps: int, block: int, seed: int = 0) -> dict:
     """Env vs bare frontend on the same frames and actions.
 
@@ -88,7 +128,7 @@ def bench_env(store: str, enc_dir: str, enc_id: str, steps: int, block: int, see
     """
     from vo_data import store as vstore
     from vo_rl.scoring import params as P
-    from vo_rl.rl.env import EnvConfig, FrontendEnv
+    from vo_rl.rl.env import EnvConfig
     from vo_rl.frontend import KLTFrontend
     from vo_rl.streams.splits import SplitConfig, resolve_split
 
@@ -100,6 +140,16 @@ def bench_env(store: str, enc_dir: str, enc_id: str, steps: int, block: int, see
     frames = [np.asarray(root[k][f"images/{reg}"][f]) for k, f, reg, _ in plan]
     params = [P.params_from_action(a) for *_, a in plan]
     fe = {r.key: KLTFrontend(EnvConfig().frontend, np.asarray(r.K)) for r in refs}
+    with ChunkLoads() as loads:
+        r = _bench_blocks(refs, enc_dir, enc_id, actions, plan, frames, params, fe, steps, block, seed)
+    cpu = loads.replay_cpu()
+    r["reads_ms"] = {k: v / steps * 1e3 for k, v in sorted(cpu.items(), key=lambda kv: -kv[1])}
+    return r
+
+
+def _bench_blocks(refs, enc_dir, enc_id, actions, plan, frames, params, fe, steps, block, seed) -> dict:
+    from vo_rl.rl.env import EnvConfig, FrontendEnv
+
     env = FrontendEnv(refs, EnvConfig(), seed=seed, encoder_dir=enc_dir, encoder_id=enc_id)
     env.reset(seed=seed)
     env_s = bare_s = env_cpu = env_thread = 0.0
@@ -211,6 +261,9 @@ def main() -> None:
         print(f"env step CPU   {r['env_thread_ms']:7.3f} ms in the stepping thread (= the step's wall "
               f"time on a quiet machine), {r['env_cpu_ms']:7.3f} ms with the loader's prefetch thread "
               f"(what one core pays per step when every core runs a worker)")
+        print("chunk reads    " + ", ".join(f"{k} {v:.3f}" for k, v in r["reads_ms"].items())
+              + f" ms CPU per step ({sum(r['reads_ms'].values()):.3f} in all: file read, checksum, "
+              "decode; the prefetch thread's work, replayed alone)")
         if not args.no_train:
             step_s, cpu_s = r["env_ms"] / 1e3, r["env_cpu_ms"] / 1e3
             k = args.envs_per_worker

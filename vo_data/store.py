@@ -86,12 +86,16 @@ def _blosc(cname: str, clevel: int, shuffle: str) -> zc.BloscCodec:
 
 # Named compressors per array, chosen by measurement on 640 px fixture scenes (docs/convert.md,
 # "Compression"; `benchmarks/bench_convert.py --codecs`): the best ratio whose encode
-# stays cheap next to PNG decoding (ingest must cost at most 1.5x the decode). Keys are array
-# names, or the first path element of nested arrays ("images", "embed"); others fall back by dtype.
+# stays cheap next to PNG decoding (ingest must cost at most 1.5x the decode), except ``flow_px``,
+# which every training transition decodes once, so its decode speed counts more than its ratio.
+# Keys are array names, or the first path element of nested arrays ("images", "embed"); others
+# fall back by dtype.
 CODECS: dict[str, tuple[Any, ...]] = {
     "rgb": (zc.ZstdCodec(level=1),),  # 1.7x at ~460 MB/s; zstd-3 gains 15% at half the speed
     "depth_m": (_blosc("lz4", 5, "shuffle"),),  # 2.2x at ~1.4 GB/s; zstd variants 2.4x at 1/5
-    "flow_px": (_blosc("lz4", 5, "bitshuffle"),),  # 5.0x at ~1.1 GB/s; zstd-1-bitshuffle 6.3x at 1/3
+    # byte shuffle: 3.0-3.3x on converted (PNG-quantised) flow, 1.3x on re-rendered 20/40 Hz flow,
+    # decoded 2-3x faster than bit shuffle (4.6-5.1x and 1.5x); see docs/convert.md
+    "flow_px": (_blosc("lz4", 5, "shuffle"),),
     "flow_mask": (zc.ZstdCodec(level=3),),  # mostly 0: ~500x at GB/s
     "T_world_cam": (zc.ZstdCodec(level=3),),
     "stamp_s": (zc.ZstdCodec(level=3),),
