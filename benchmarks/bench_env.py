@@ -3,7 +3,9 @@
 1. Env step time against the bare frontend on the same frames and actions: the env (regime
    stream reads with prefetch, cached embeddings, reward) is stepped with a fixed seeded action
    sequence; then a bare ``KLTFrontend`` runs ``update`` on exactly the frames the env processed
-   (preloaded into memory) with the same parameters. Goal: env / bare <= 1.25.
+   (preloaded into memory) with the same parameters. Goal: env / bare <= 1.25. Also printed:
+   the CPU of the loader's chunk reads per array (flow, images, mask, embeddings): the same
+   chunks read again one at a time after the timed steps.
 2. Training transitions per second of ``vo-rl train``'s PPO (paper hyperparameters except
    n_envs, and batch = one rollout) with n workers x ``--envs-per-worker`` envs each (1 worker:
    all envs in the learner's process, DummyVecEnv; n > 1: ``GroupedSubprocVecEnv``, spawn),
