@@ -1,4 +1,4 @@
-total_steps: 163840
+total_steps: 245760
 n_envs: 2
 seed: 0
 device: auto
