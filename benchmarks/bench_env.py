@@ -130,7 +130,7 @@ def bench_env(store: str, enc_dir: str, enc_id: str, steps: int, block: int, see
     """
     from vo_data import store as vstore
     from vo_rl.scoring import params as P
-    from vo_rl.rl.env import EnvConfig
+    from vo_rl.rl.env import EnvConfig, FrontendEnv
     from vo_rl.frontend import KLTFrontend
     from vo_rl.streams.splits import SplitConfig, resolve_split
 
@@ -142,39 +142,32 @@ def bench_env(store: str, enc_dir: str, enc_id: str, steps: int, block: int, see
     frames = [np.asarray(root[k][f"images/{reg}"][f]) for k, f, reg, _ in plan]
     params = [P.params_from_action(a) for *_, a in plan]
     fe = {r.key: KLTFrontend(EnvConfig().frontend, np.asarray(r.K)) for r in refs}
-    with ChunkLoads() as loads:
-        r = _bench_blocks(refs, enc_dir, enc_id, actions, plan, frames, params, fe, steps, block, seed)
+    with ChunkLoads() as loads:  # the chunks the loader reads, read again below
+        env = FrontendEnv(refs, EnvConfig(), seed=seed, encoder_dir=enc_dir, encoder_id=enc_id)
+        env.reset(seed=seed)
+        env_s = bare_s = env_cpu = env_thread = 0.0
+        for lo in range(0, steps, block):
+            hi = min(lo + block, steps)
+            t0, c0, th0 = time.perf_counter(), time.process_time(), time.thread_time()
+            for a in actions[lo:hi]:
+                if env.step(a)[3]:
+                    env.reset()
+            env_s += time.perf_counter() - t0
+            env_cpu += time.process_time() - c0  # all threads: the loader's prefetch included
+            env_thread += time.thread_time() - th0  # the stepping thread alone
+            t0 = time.perf_counter()
+            for (k, f, _, _), gray, p in zip(plan[lo:hi], frames[lo:hi], params[lo:hi]):
+                if f == 0:
+                    fe[k].reset()
+                fe[k].update(gray, p)
+            bare_s += time.perf_counter() - t0
+        assert env.live_embeddings == 0, "benchmark expects cached embeddings"
+        env.close()
     cpu = loads.replay_cpu()
-    r["reads_ms"] = {k: v / steps * 1e3 for k, v in sorted(cpu.items(), key=lambda kv: -kv[1])}
-    return r
-
-
-def _bench_blocks(refs, enc_dir, enc_id, actions, plan, frames, params, fe, steps, block, seed) -> dict:
-    from vo_rl.rl.env import EnvConfig, FrontendEnv
-
-    env = FrontendEnv(refs, EnvConfig(), seed=seed, encoder_dir=enc_dir, encoder_id=enc_id)
-    env.reset(seed=seed)
-    env_s = bare_s = env_cpu = env_thread = 0.0
-    for lo in range(0, steps, block):
-        hi = min(lo + block, steps)
-        t0, c0, th0 = time.perf_counter(), time.process_time(), time.thread_time()
-        for a in actions[lo:hi]:
-            if env.step(a)[3]:
-                env.reset()
-        env_s += time.perf_counter() - t0
-        env_cpu += time.process_time() - c0  # all threads: the loader's prefetch included
-        env_thread += time.thread_time() - th0  # the stepping thread alone
-        t0 = time.perf_counter()
-        for (k, f, _, _), gray, p in zip(plan[lo:hi], frames[lo:hi], params[lo:hi]):
-            if f == 0:
-                fe[k].reset()
-            fe[k].update(gray, p)
-        bare_s += time.perf_counter() - t0
-    assert env.live_embeddings == 0, "benchmark expects cached embeddings"
-    env.close()
+    reads = {k: v / steps * 1e3 for k, v in sorted(cpu.items(), key=lambda kv: -kv[1])}
     return {"steps": steps, "env_ms": env_s / steps * 1e3, "bare_ms": bare_s / steps * 1e3,
             "env_cpu_ms": env_cpu / steps * 1e3, "env_thread_ms": env_thread / steps * 1e3,
-            "ratio": env_s / bare_s}
+            "ratio": env_s / bare_s, "reads_ms": reads}
 
 
 def bench_train(store: str, enc_dir: str, enc_id: str, workers: int, envs_per_worker: int,

@@ -79,14 +79,15 @@ pipeline:
   # PSO per s, raised until it is within 0.5 % of the training grid's best static (issue 14):
   pso:
     1: {budget: 40, particles: 8}      # +2.4 % over the grid's best at s = 1 (headroom_train)
-    # s = 3: 40 evaluations gave -18.9 %, 120 -0.56 %, 200 the same (12 particles collapse on
-    # FAST 0); 24 particles x 10 generations find FAST 15, patch 17, RANSAC 0: +2.57 % (NOTES.md)
+    # s = 3, against the grid without RANSAC 0: 40 evaluations gave -18.9 %, 120 -0.56 %, 200 the
+    # same (12 particles collapse on FAST 0); 24 particles x 10 generations find FAST 15, patch
+    # 17, RANSAC 0: +2.57 % (+1.31 % against the grid with RANSAC 0, the 12-particle one -1.77 %)
     3: {budget: 240, particles: 24}
   # PPO starts at PSO's setting of its s ('' = SB3's start, the action space's centre: at s = 3 the
   # first run's policies never left its expensive centre in 20 480 transitions, docs/experiment.md)
   rl_init: pso
   headroom_grid: ""            # test split: "" = vo-rl headroom's default 150-point grid
-  # training split (PSO's check): 5 x 3 x 3 = 45 points, a third of the default's cost
+  # training split (PSO's check): 5 x 3 x 4 = 60 points, 0.4 of the default's cost
   headroom_train_grid: "10,20,40,80,160:11,15,21:0,0.99,2.01,3.0"
   headroom_rates_hz: [20]      # the goal is stated at 20 Hz
   workers: 2
