@@ -40,8 +40,8 @@ s3:
   # the goal is stated at s = 3: 8 x the transitions (320 updates). The third run trained to
   # 61 440 (as the second, so that the two differ only in the observation), was evaluated there
   # (the RL_61440 rows), resumed to 102 400 (RL_102400), to 163 840 (RL_163840), to 245 760
-  # (RL_245760) and to 286 720 (results/experiment/NOTES.md)
-  total_steps: 286720
+  # (RL_245760), to 286 720 (RL_286720) and to 368 640 (results/experiment/NOTES.md)
+  total_steps: 368640
   env: {reward: {s: 3.0}}
 
 # Smoke-test size: a few PPO updates, seconds each (the whole --tiny pipeline: 456 s at load 17).
