@@ -17,6 +17,24 @@ OpenVINS bookkeeping around it:
    uses std::sort, whose tie order is unspecified), then those on the mask are dropped.
 5. All new corners are refined with ``cv2.cornerSubPix`` (half window 5, COUNT|EPS 20, 0.001),
    then accepted in order unless their occupancy cell is already taken.
+
+Step 4 keeps 9 of what can be tens of thousands of corners in a noisy 640 px image, and turning
+OpenCV's keypoints into arrays costs as much as finding them. So a cell is searched first at a
+higher threshold ``t' > t`` (a hint: :data:`HINT_FRACTION` of the cell's k-th strongest response
+the last time it was searched) and at ``t`` only when ``t'`` finds fewer than k corners. The
+result is the same corners in the same order, because with non-max suppression the corners
+FAST(t) keeps with a response >= t' are exactly the corners FAST(t') keeps:
+
+- a corner's response (OpenCV's ``cornerScore``) is A - 1, where A is the largest over the
+  circle's 9-pixel arcs of the smallest brightness step along the arc, and it does not depend on
+  the threshold; a pixel is a corner at t when A > t;
+- non-max suppression keeps a corner when its response beats all 8 neighbours' (0 for
+  non-corners). A neighbour that is a corner at t but not at t' (t < A_n <= t') has a response
+  below t' <= the corner's, so it never decides the comparison either way.
+
+So when FAST(t') finds k or more corners, the k strongest of FAST(t) are the k strongest of
+FAST(t'), with the same ties in the same raster order. The hint only changes the time taken
+(``tests/vo_rl/frontend/test_frontend_fast_grid.py`` checks the equality against plain OpenCV).
 """
 
 from __future__ import annotations
@@ -30,6 +48,10 @@ from numba import njit
 from vo_rl.frontend.config import FrontendConfig
 
 MIN_FEAT_PERCENT = 0.5
+#: A cell is searched first at this share of its k-th strongest response from its last search
+#: (module docstring). Any value gives the same corners; 0.75 measured fastest on the hard 640 px
+#: training scenes (docs/frontend.md).
+HINT_FRACTION = 0.75
 
 
 @njit(cache=True, nogil=True)
@@ -127,6 +149,11 @@ class GridDetector:
                                                     type=cv2.FAST_FEATURE_DETECTOR_TYPE_9_16)
         self._subpix_crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS,
                              cfg.subpix_max_iter, cfg.subpix_eps)
+        self._kth: dict[tuple[int, int], float] = {}  # cell -> k-th strongest response, last search
+
+    def reset(self) -> None:
+        """Forget the per-cell threshold hints (they change only the time a search takes)."""
+        self._kth.clear()
 
     def prune(self, image_shape: tuple[int, int], pts: np.ndarray):
         """Step 1: (keep (N,) bool, occupancy (H//d, W//d) bool, cell counts (gy, gx), mask (H, W) uint8)."""
@@ -151,27 +178,40 @@ class GridDetector:
         """Step 4: raw integer FAST corners (M, 2) float32 in image px, in cell order."""
         h, w = image.shape
         sx, sy = w // self.cfg.grid_x, h // self.cfg.grid_y
-        self._fast.setThreshold(int(threshold))
-        kps_all: list = []
+        k = self.counts.per_cell
+        threshold = int(threshold)
+        xy_all: list[np.ndarray] = []
+        resp_all: list[np.ndarray] = []
         bounds = [0]
         origins = []
         for cx, cy in cells:
             x0, y0 = cx * sx, cy * sy
             if x0 + sx > w or y0 + sy > h:
                 continue
-            kps = self._fast.detect(image[y0:y0 + sy, x0:x0 + sx])
-            if kps:
-                kps_all.extend(kps)
-                bounds.append(len(kps_all))
-                origins.append((x0, y0))
-        if not kps_all:
+            crop = image[y0:y0 + sy, x0:x0 + sx]
+            kps = ()
+            hinted = int(HINT_FRACTION * self._kth.get((cx, cy), 0))
+            if hinted > threshold:
+                self._fast.setThreshold(hinted)
+                kps = self._fast.detect(crop)
+            if len(kps) < k:
+                self._fast.setThreshold(threshold)
+                kps = self._fast.detect(crop)
+            if not kps:
+                self._kth[(cx, cy)] = 0
+                continue
+            resp = np.fromiter((kp.response for kp in kps), np.float32, len(kps))
+            self._kth[(cx, cy)] = float(np.partition(resp, resp.size - k)[resp.size - k]) if resp.size >= k else 0
+            xy_all.append(cv2.KeyPoint_convert(kps).reshape(-1, 2))
+            resp_all.append(resp)
+            bounds.append(bounds[-1] + len(kps))
+            origins.append((x0, y0))
+        if not xy_all:
             return np.zeros((0, 2), np.float32)
-        # one conversion for all cells; the per-cell ranking and mask test run in numba
-        xy = cv2.KeyPoint_convert(kps_all).reshape(-1, 2)
-        resp = np.array([kp.response for kp in kps_all], np.float32)
-        out = np.empty((len(kps_all), 2), np.float32)
-        n = _select_cells(xy, resp, np.array(bounds, np.int64), np.array(origins, np.float32),
-                          self.counts.per_cell, mask, out)
+        # the per-cell ranking and mask test run in numba
+        out = np.empty((bounds[-1], 2), np.float32)
+        n = _select_cells(np.concatenate(xy_all), np.concatenate(resp_all), np.array(bounds, np.int64),
+                          np.array(origins, np.float32), k, mask, out)
         return out[:n]
 
     def refine(self, image: np.ndarray, corners: np.ndarray) -> np.ndarray:

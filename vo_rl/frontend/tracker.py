@@ -173,6 +173,7 @@ class KLTFrontend:
 
     def reset(self) -> None:
         """Forget all tracks, the previous frame and the id counter."""
+        self._detector.reset()
         self._frame = -1
         self._next_id = 0
         self._prev_pyr: Pyramid | None = None

@@ -22,6 +22,20 @@ def test_grid_constants_follow_openvins():
     assert (c.per_cell, c.eligible_below, c.skip_below) == (2, 1, 15)
 
 
+def _opencv_cells(img, mask, cells, thr, k, sx, sy):
+    """Step 4 with plain OpenCV at the given threshold, every cell searched once."""
+    fast = cv2.FastFeatureDetector_create(thr, True, cv2.FAST_FEATURE_DETECTOR_TYPE_9_16)
+    expected = []
+    for cx, cy in cells:
+        kps = fast.detect(img[cy * sy:(cy + 1) * sy, cx * sx:(cx + 1) * sx].copy())
+        kps = sorted(kps, key=lambda kp: -kp.response)[:k]  # sorted() is stable
+        for kp in kps:
+            x, y = kp.pt[0] + cx * sx, kp.pt[1] + cy * sy
+            if mask[int(y), int(x)] <= 127:
+                expected.append((x, y))
+    return np.array(expected, np.float32).reshape(-1, 2)
+
+
 def test_cells_match_opencv_on_crops():
     img = _image(128)
     cfg = FrontendConfig(num_pts=64, grid_x=4, grid_y=3)
@@ -31,19 +45,52 @@ def test_cells_match_opencv_on_crops():
     mask = np.zeros_like(img)
     mask[40:60, 40:90] = 255
     for thr in (5, 20, 60):
-        got = det.detect_cells(img, mask, cells, thr)
-        fast = cv2.FastFeatureDetector_create(thr, True, cv2.FAST_FEATURE_DETECTOR_TYPE_9_16)
-        sx, sy = 128 // 4, 128 // 3
-        expected = []
-        for cx, cy in cells:
-            kps = fast.detect(img[cy * sy:(cy + 1) * sy, cx * sx:(cx + 1) * sx].copy())
-            kps = sorted(kps, key=lambda kp: -kp.response)[:k]  # sorted() is stable
-            for kp in kps:
-                x, y = kp.pt[0] + cx * sx, kp.pt[1] + cy * sy
-                if mask[int(y), int(x)] <= 127:
-                    expected.append((x, y))
-        np.testing.assert_array_equal(got, np.array(expected, np.float32).reshape(-1, 2))
+        det.reset()
+        expected = _opencv_cells(img, mask, cells, thr, k, 128 // 4, 128 // 3)
+        np.testing.assert_array_equal(det.detect_cells(img, mask, cells, thr), expected)
         assert len(expected) > 0
+
+
+class _CountingFast:
+    """cv2.FastFeatureDetector that records the thresholds it is run at."""
+
+    def __init__(self, fast):
+        self.fast, self.thresholds = fast, []
+
+    def setThreshold(self, t):
+        self._t = t
+        self.fast.setThreshold(t)
+
+    def detect(self, img):
+        self.thresholds.append(self._t)
+        return self.fast.detect(img)
+
+
+def test_threshold_hints_keep_opencvs_corners():
+    """The second search of a cell starts at a higher threshold (the hint); whether that finds
+    enough corners (noisy frames) or not (a smooth frame after a noisy one: the fallback to the
+    requested threshold), the corners are plain OpenCV's at the requested threshold."""
+    rng = np.random.default_rng(3)
+    base = _image(160).astype(np.float64)
+    noisy = [np.clip(base + rng.normal(0, s, base.shape), 0, 255).astype(np.uint8) for s in (25, 12, 40)]
+    smooth = cv2.GaussianBlur(_image(160), (0, 0), 2.5)
+    cfg = FrontendConfig(num_pts=100, grid_x=4, grid_y=4)
+    det = GridDetector(cfg)
+    det._fast = spy = _CountingFast(det._fast)
+    k = GridCounts.of(cfg).per_cell
+    cells = [(cx, cy) for cx in range(4) for cy in range(4)]
+    mask = np.zeros((160, 160), np.uint8)
+    mask[50:80, 20:140] = 255
+    hinted = fell_back = 0
+    for thr in (0, 10, 25):
+        for img in noisy + [smooth] + noisy[:1]:
+            spy.thresholds.clear()
+            got = det.detect_cells(img, mask, cells, thr)
+            np.testing.assert_array_equal(got, _opencv_cells(img, mask, cells, thr, k, 40, 40))
+            hinted += sum(t > thr for t in spy.thresholds)
+            fell_back += len(spy.thresholds) - len(cells)  # cells searched twice
+    assert hinted > 0, "the hinted path was never taken"
+    assert fell_back > 0, "the fallback path was never taken"
 
 
 def test_prune_border_min_distance_and_mask():
