@@ -22,7 +22,10 @@ coefficients, a C++ OpenVINS frontend on a Ryzen 9 9950X3D); the table gives the
 three regimes, made by the augment stage's own ``augment_frames``, and the texture mosaic above.
 Next to it, the OpenCV-only frontend's CPU time per update on the same frames against the same
 estimates: what a compiled (C++) KLT and RANSAC get against Table II on the machine at hand, so
-the machine's speed and the implementation's can be told apart.
+the machine's speed and the implementation's can be told apart. ``--store S --trajectory T``
+replaces the scenes by the first ``--frames`` frames of T's regime streams in store S (at the
+store's own size; e.g. the experiment's hard scenes, whose noisy frames give FAST tens of
+thousands of candidates).
 
     .venv/bin/python benchmarks/bench_frontend.py [--frames 40] [--size 640] [--repeats 5]
         [--model-sizes 320,640] [--model-params 20:15:2,40:7:1,10:31:3] [--model-only]
@@ -32,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import resource
+import sys
 import time
 import tracemalloc
 
@@ -241,6 +245,22 @@ def room_frames(n: int, size: int, rate_hz: float = 20.0, seed: int = 1,
     return {r.value: list(a) for r, a in out.items()}, fx.K
 
 
+def store_frames(store: str, trajectory: str, n: int) -> tuple[dict[str, list[np.ndarray]], np.ndarray]:
+    """The first n frames of each regime stream of ``trajectory`` in a Zarr store, and its K."""
+    import zarr
+
+    from vo_rl.evaluation.track import intrinsics
+
+    try:
+        group = zarr.open_group(store, mode="r")[trajectory]
+    except (KeyError, FileNotFoundError, ValueError) as e:
+        sys.exit(f"{store}: no trajectory group {trajectory!r} ({e})")
+    if "images" not in group:
+        sys.exit(f"{store}/{trajectory}: no images/ streams (run vo-data augment first)")
+    streams = {name: list(group["images"][name][:n]) for name in sorted(group["images"].array_keys())}
+    return streams, intrinsics(group)
+
+
 def model_ratios(frames, cfg, K, p, repeats: int) -> dict[str, float]:
     """Per tracked update: fastest-of-``repeats`` CPU time / Table II estimate for its counts."""
     from vo_rl.scoring import runtime_model as rm
@@ -284,14 +304,25 @@ def runtime_model_table(args, cfg: FrontendConfig) -> None:
     for item in args.model_params.split(","):
         ft, ps, rp = item.split(":")
         settings.append(FrontendParams(int(ft), int(ps), float(rp)))
+    if args.store:
+        streams, K_store = store_frames(args.store, args.trajectory, args.frames)
+        size_store = streams[next(iter(streams))][0].shape[1]
+        if size_store not in {int(v) for v in args.model_sizes.split(",")}:
+            sys.exit(f"{args.store}/{args.trajectory}: frames are {size_store} px wide; pass "
+                     f"--model-sizes {size_store}")
     print(f"measured CPU time / Table II runtime model, per tracked update "
           f"(fastest of {args.repeats} passes; median [10-90 %]); goal <= 1.5 at 640 px")
     print(f"{'size':>5s} {'scene':11s} {'fast:patch:rho':>14s} {'n_klt':>6s} {'cpu ms':>7s} "
           f"{'model ms':>8s} {'ratio':>6s} {'[10-90 %]':>11s} {'opencv ms':>9s} {'ratio':>6s}")
     for size in (int(v) for v in args.model_sizes.split(",")):
-        scenes, K = room_frames(args.frames, size)
+        if args.store:  # the store's own frames, at its own size (no resampling)
+            if size != size_store:
+                continue
+            scenes, K = streams, K_store
+        else:
+            scenes, K = room_frames(args.frames, size)
+            scenes["mosaic"] = make_frames(args.frames, size)
         f, c = size / 2, (size - 1) / 2
-        scenes["mosaic"] = make_frames(args.frames, size)
         for name, frames in scenes.items():
             k = K if name != "mosaic" else np.array([[f, 0, c], [0, f, c], [0, 0, 1]])
             model_ratios(frames[:3], cfg, k, settings[0], 1)  # numba compile / cache load
@@ -324,7 +355,12 @@ def main() -> None:
                     help="fast_threshold:patch_size:ransac_px settings of that table")
     ap.add_argument("--model-only", action="store_true",
                     help="print only the measured / modelled table")
+    ap.add_argument("--store", help="a Zarr store (vo-data convert + augment): the table's scenes are "
+                    "--trajectory's regime streams instead of the fixture room and the mosaic")
+    ap.add_argument("--trajectory", help="ENV/DIFFICULTY/TRAJ of --store, e.g. HardTrain00/Data_hard/P000")
     args = ap.parse_args()
+    if bool(args.store) != bool(args.trajectory):
+        ap.error("--store and --trajectory go together")
     if args.cv_threads > 0:
         cv2.setNumThreads(args.cv_threads)
     cfg = FrontendConfig(num_pts=args.num_pts)

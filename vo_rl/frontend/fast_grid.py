@@ -50,7 +50,7 @@ from vo_rl.frontend.config import FrontendConfig
 MIN_FEAT_PERCENT = 0.5
 #: A cell is searched first at this share of its k-th strongest response from its last search
 #: (module docstring). Any value gives the same corners; 0.75 measured fastest on the hard 640 px
-#: training scenes (docs/frontend.md).
+#: training scenes, and a minimum gap to the requested threshold bought nothing (docs/frontend.md).
 HINT_FRACTION = 0.75
 
 
