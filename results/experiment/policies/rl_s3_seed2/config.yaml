@@ -1,4 +1,4 @@
-total_steps: 286720
+total_steps: 368640
 n_envs: 2
 seed: 2
 device: auto
