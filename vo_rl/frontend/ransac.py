@@ -293,11 +293,18 @@ def _seven_point(m1, m2, idx, out):
 
 
 @njit(cache=True, nogil=True)
-def _count_inliers(m1, m2, f, t_sq, mask):
-    """OpenCV FM computeError + findInliers: writes mask, returns the inlier count."""
+def _count_inliers(m1, m2, f, t_sq, mask, need):
+    """OpenCV FM computeError + findInliers: writes mask, returns the inlier count.
+
+    Stops as soon as the count can no longer exceed ``need`` (the count a model must beat to
+    replace the best one): the model is then rejected, as OpenCV rejects it after counting every
+    point, and the partial ``mask`` is never used. Same result, fewer points scored.
+    """
     n = m1.shape[0]
     good = 0
     for i in range(n):
+        if good + (n - i) <= need:
+            return good
         x1 = np.float64(m1[i, 0])
         y1 = np.float64(m1[i, 1])
         x2 = np.float64(m2[i, 0])
@@ -374,8 +381,9 @@ def _ransac_kernel(m1, m2, threshold, confidence, max_iters, seed, best_mask, be
         passes += 1
         nm = _seven_point(m1, m2, idx, models)
         for k in range(nm):
-            good = _count_inliers(m1, m2, models[k], t_sq, mask)
-            if good > max(max_good, MODEL_POINTS - 1):
+            need = max(max_good, MODEL_POINTS - 1)
+            good = _count_inliers(m1, m2, models[k], t_sq, mask, need)
+            if good > need:
                 best_mask[:] = mask
                 best_f[:] = models[k]
                 max_good = good

@@ -117,3 +117,46 @@ def test_zero_threshold_is_opencv_fallback():
     assert res.inliers.all()  # threshold 3 in normalised units accepts everything here
     with pytest.raises(ValueError):
         ransac_fundamental(x1[:7], x2[:7], 0.01)
+
+
+def test_early_stopped_inlier_count_changes_nothing(monkeypatch):
+    """The kernel stops scoring a model once it cannot beat the best one. The same kernel compiled
+    around a count that scores every point (written here, OpenCV's computeError + findInliers)
+    must give the same iterations, best model, inlier mask and count, also where successive best
+    models differ by a single inlier (tight thresholds, many cases)."""
+    from numba import njit
+
+    from vo_rl.frontend import ransac
+
+    @njit
+    def count_all(m1, m2, f, t_sq, mask, need):
+        good = 0
+        for i in range(m1.shape[0]):
+            x1, y1 = np.float64(m1[i, 0]), np.float64(m1[i, 1])
+            x2, y2 = np.float64(m2[i, 0]), np.float64(m2[i, 1])
+            a, b, c = f[0] * x1 + f[1] * y1 + f[2], f[3] * x1 + f[4] * y1 + f[5], f[6] * x1 + f[7] * y1 + f[8]
+            e2 = (x2 * a + y2 * b + c) ** 2 * (1.0 / (a * a + b * b))
+            a, b, c = f[0] * x2 + f[3] * y2 + f[6], f[1] * x2 + f[4] * y2 + f[7], f[2] * x2 + f[5] * y2 + f[8]
+            e1 = (x1 * a + y1 * b + c) ** 2 * (1.0 / (a * a + b * b))
+            mask[i] = np.float32(e2 if e1 < e2 else e1) <= t_sq
+            good += mask[i]
+        return good
+
+    monkeypatch.setattr(ransac, "_count_inliers", count_all)
+    reference = njit(ransac._ransac_kernel.py_func)  # compiled now, around count_all
+    reference(np.zeros((8, 2), np.float32), np.ones((8, 2), np.float32), 0.01, 0.99, 1, np.uint64(1),
+              np.zeros(8, np.uint8), np.zeros(9))
+    monkeypatch.undo()
+    rng = np.random.default_rng(5)
+    for _ in range(120):
+        n = int(rng.integers(20, 220))
+        x1, x2, _, _ = _two_views(rng, n, float(rng.uniform(0, 0.5)), float(rng.uniform(0.3, 1.5)))
+        t = float(rng.uniform(0.3, 2.0)) / F_PX
+        outs = []
+        for kernel in (ransac._ransac_kernel, reference):
+            mask, f = np.zeros(n, np.uint8), np.zeros(9)
+            outs.append((tuple(map(int, kernel(x1, x2, t, 0.999, 1000, np.uint64(2**64 - 1), mask, f))), mask, f))
+        (r_got, m_got, f_got), (r_ref, m_ref, f_ref) = outs
+        assert r_got == r_ref
+        np.testing.assert_array_equal(m_got, m_ref)
+        np.testing.assert_array_equal(f_got, f_ref)
