@@ -150,7 +150,7 @@ def test_resume_after_sigkill_continues_the_step_count(fixture_store, encoder_di
     assert third.returncode == 0 and load_run(run)[0].num_timesteps == 3072
 
 
-@pytest.mark.slow
+@pytest.mark.long  # 133 s of a 787 s `make test` on a 2.45 GHz EPYC: minutes, so `make test-all`
 def test_short_training_beats_uniformly_random_actions(tmp_path, encoder_dir):
     """Fixture data where the best parameters depend on the regime.
 
