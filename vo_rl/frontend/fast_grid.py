@@ -197,11 +197,10 @@ class GridDetector:
             if len(kps) < k:
                 self._fast.setThreshold(threshold)
                 kps = self._fast.detect(crop)
-            if not kps:
-                self._kth[(cx, cy)] = 0
-                continue
             resp = np.fromiter((kp.response for kp in kps), np.float32, len(kps))
             self._kth[(cx, cy)] = float(np.partition(resp, resp.size - k)[resp.size - k]) if resp.size >= k else 0
+            if not kps:
+                continue
             xy_all.append(cv2.KeyPoint_convert(kps).reshape(-1, 2))
             resp_all.append(resp)
             bounds.append(bounds[-1] + len(kps))
