@@ -20,6 +20,11 @@ Speed: the window loops run in float32 on integer values (exact for the intensit
 float like OpenCV's) with ``fastmath`` so LLVM vectorises them, in fixed chunks of 16 pixels
 (a window row of ``win`` px is padded to a multiple of 16 with zero-gradient lanes), into
 buffers allocated once per call; the previous frame's pyramid and gradients come prebuilt.
+The window loops index the flat buffers with unsigned integers (a window's first pixel is never
+left of its level's padded block, since the pad exceeds the window): numba then emits no
+negative-index wraparound, and no array view per 16-pixel chunk, which cost more than the
+chunk's arithmetic (the KLT section -28 % on the hard 640 px scenes, the same results to the
+bit, docs/frontend.md).
 """
 
 from __future__ import annotations
@@ -57,27 +62,22 @@ def _template(img, gx, gy, r00, s, win, wp, w00, w01, w10, w11, lane_mask, tmpl,
     a22 = np.float32(0.0)
     for y in range(win):
         for c in range(0, wp, LANES):
-            r0 = r00 + y * s + c
-            i0 = img[r0:r0 + LANES + 1]
-            i1 = img[r0 + s:r0 + s + LANES + 1]
-            gx0 = gx[r0:r0 + LANES + 1]
-            gx1 = gx[r0 + s:r0 + s + LANES + 1]
-            gy0 = gy[r0:r0 + LANES + 1]
-            gy1 = gy[r0 + s:r0 + s + LANES + 1]
-            o = y * wp + c
-            t_row = tmpl[o:o + LANES]
-            tx_row = tgx[o:o + LANES]
-            ty_row = tgy[o:o + LANES]
-            m_row = lane_mask[c:c + LANES]
-            for x in range(LANES):
-                iv = _bilerp_fixed(i0[x], i0[x + 1], i1[x], i1[x + 1], w00, w01, w10, w11, r9, s9)
-                gxv = _bilerp_fixed(gx0[x], gx0[x + 1], gx1[x], gx1[x + 1], w00, w01, w10, w11,
-                                    r14, s14) * m_row[x]
-                gyv = _bilerp_fixed(gy0[x], gy0[x + 1], gy1[x], gy1[x + 1], w00, w01, w10, w11,
-                                    r14, s14) * m_row[x]
-                t_row[x] = iv
-                tx_row[x] = gxv
-                ty_row[x] = gyv
+            r0 = np.uint64(r00 + y * s + c)
+            r1 = r0 + np.uint64(s)
+            o = np.uint64(y * wp + c)
+            cu = np.uint64(c)
+            for xi in range(LANES):
+                x = np.uint64(xi)
+                x1 = x + np.uint64(1)
+                iv = _bilerp_fixed(img[r0 + x], img[r0 + x1], img[r1 + x], img[r1 + x1],
+                                   w00, w01, w10, w11, r9, s9)
+                gxv = _bilerp_fixed(gx[r0 + x], gx[r0 + x1], gx[r1 + x], gx[r1 + x1],
+                                    w00, w01, w10, w11, r14, s14) * lane_mask[cu + x]
+                gyv = _bilerp_fixed(gy[r0 + x], gy[r0 + x1], gy[r1 + x], gy[r1 + x1],
+                                    w00, w01, w10, w11, r14, s14) * lane_mask[cu + x]
+                tmpl[o + x] = iv
+                tgx[o + x] = gxv
+                tgy[o + x] = gyv
                 a11 += gxv * gxv
                 a12 += gxv * gyv
                 a22 += gyv * gyv
@@ -93,18 +93,17 @@ def _residual(img, r00, s, win, wp, w00, w01, w10, w11, tmpl, tgx, tgy):
     b2 = np.float32(0.0)
     for y in range(win):
         for c in range(0, wp, LANES):
-            r0 = r00 + y * s + c
-            j0 = img[r0:r0 + LANES + 1]
-            j1 = img[r0 + s:r0 + s + LANES + 1]
-            o = y * wp + c
-            t_row = tmpl[o:o + LANES]
-            tx_row = tgx[o:o + LANES]
-            ty_row = tgy[o:o + LANES]
-            for x in range(LANES):
-                jv = _bilerp_fixed(j0[x], j0[x + 1], j1[x], j1[x + 1], w00, w01, w10, w11, r9, s9)
-                diff = jv - t_row[x]
-                b1 += diff * tx_row[x]
-                b2 += diff * ty_row[x]
+            r0 = np.uint64(r00 + y * s + c)
+            r1 = r0 + np.uint64(s)
+            o = np.uint64(y * wp + c)
+            for xi in range(LANES):
+                x = np.uint64(xi)
+                x1 = x + np.uint64(1)
+                jv = _bilerp_fixed(img[r0 + x], img[r0 + x1], img[r1 + x], img[r1 + x1],
+                                   w00, w01, w10, w11, r9, s9)
+                diff = jv - tmpl[o + x]
+                b1 += diff * tgx[o + x]
+                b2 += diff * tgy[o + x]
     return b1, b2
 
 
