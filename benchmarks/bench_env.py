@@ -16,6 +16,11 @@
    transition (rollout forwards, buffers, the PPO update: the serial share, since the learner
    waits while the workers step). From those two, the projection to 16 cores (Amdahl:
    ``1 / (env CPU / 16 + learner CPU)``) and the cost of 5e7 transitions.
+3. The learner alone at the paper's layout (``configs/train.yaml``: 256 envs x 128 steps, batch
+   2048): PPO over 256 :class:`ReplayEnv` envs (the training env's spaces, observations drawn
+   once, microseconds a step), so the forwards run on batches of 256 as on a 16-worker x 16-env
+   machine; its CPU per transition is the serial share of a second 16-core projection
+   (``--no-learner`` skips it, ~15 s).
 
 Prints peak RSS (this process and its children) and the load average. Small defaults finish in
 a few minutes on an idle 2-core machine; ``--size 640 --steps 2000`` is closer to TartanAirV2.
@@ -36,6 +41,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
@@ -204,6 +210,69 @@ def bench_train(store: str, enc_dir: str, enc_id: str, workers: int, envs_per_wo
         vec.close()
 
 
+class ReplayEnv(gym.Env):
+    """Stand-in env for timing the learner alone: the training env's observation and action
+    spaces, a fixed pool of observations drawn from them (seeded), reward 0, an episode end every
+    ``period`` steps. A step costs microseconds, so PPO over these envs times only the learner's
+    work: the batched forwards, the rollout buffer, GAE and the update."""
+
+    def __init__(self, env_cfg, seed: int, period: int = 256) -> None:
+        from vo_rl.rl.env import N_PARAMS, observation_space
+
+        self.observation_space = observation_space(env_cfg)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (N_PARAMS,), np.float32)
+        self.observation_space.seed(seed)
+        self._pool = [self.observation_space.sample() for _ in range(16)]
+        self._period = period
+        self._t = 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self._t = 0
+        return self._pool[0], {}
+
+    def step(self, action):
+        self._t += 1
+        return self._pool[self._t % len(self._pool)], 0.0, False, self._t % self._period == 0, {}
+
+
+def bench_learner(rollouts: int = 1) -> dict:
+    """Learner CPU per transition at the paper's layout (``configs/train.yaml``: n_envs, n_steps,
+    batch size, epochs, nets), on :class:`ReplayEnv` envs in one process: what the learner costs
+    when the paper's 256 envs run on 16 workers (16 per worker), the serial share of the 16-core
+    projection. One warm-up rollout + update, then ``rollouts`` timed; the replay envs' own stepping
+    (timed alone) is subtracted."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import Logger
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
+
+    from vo_rl.rl.callbacks import TorchThreads
+    from vo_rl.rl.policy import PrivilegedCriticPolicy
+    from vo_rl.rl.train import load_train_config, ppo_kwargs
+
+    cfg = load_train_config(REPO / "configs" / "train.yaml")
+    per = cfg.n_envs * cfg.ppo.n_steps
+    vec = VecMonitor(DummyVecEnv([lambda i=i: ReplayEnv(cfg.env, seed=i) for i in range(cfg.n_envs)]))
+    model = PPO(PrivilegedCriticPolicy, vec, device="cpu", verbose=0, **ppo_kwargs(cfg))
+    model.set_logger(Logger(None, []))
+    threads = TorchThreads(cfg.torch_threads)
+    model.learn(per, callback=threads)
+    c0 = time.process_time()
+    model.learn(per * rollouts, callback=threads, reset_num_timesteps=False)
+    cpu = time.process_time() - c0
+    actions = np.zeros((cfg.n_envs, 3), np.float32)
+    vec.reset()
+    c1 = time.process_time()
+    for _ in range(cfg.ppo.n_steps):
+        vec.step(actions)
+    env_cpu = (time.process_time() - c1) * rollouts
+    n = per * rollouts
+    vec.close()
+    return {"learner_cpu_ms": (cpu - env_cpu) / n * 1e3, "replay_env_ms": env_cpu / n * 1e3,
+            "n_envs": cfg.n_envs, "n_steps": cfg.ppo.n_steps, "batch_size": cfg.ppo.batch_size,
+            "n_epochs": cfg.ppo.n_epochs, "torch_threads": cfg.torch_threads}
+
+
 def peak_rss_mb() -> tuple[float, float]:
     own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
@@ -219,6 +288,8 @@ def main() -> None:
     ap.add_argument("--block", type=int, default=20, help="steps per alternated env/bare block")
     ap.add_argument("--train-steps", type=int, default=2048, help="transitions per training run")
     ap.add_argument("--no-train", action="store_true", help="skip the training-throughput part")
+    ap.add_argument("--no-learner", action="store_true",
+                    help="skip timing the learner alone at the paper's layout (256 replay envs)")
     ap.add_argument("--envs-per-worker", type=int, default=4,
                     help="envs per worker process in the training runs (1: one env per process)")
     ap.add_argument("--workers", default="1,2", help="worker counts of the training runs")
@@ -280,6 +351,16 @@ def main() -> None:
                       f" = {rate * thread_s / n:.2f} of n / quiet env step, {rate * cpu_s / n:.2f} of "
                       f"n / env CPU; 5e7 transitions in {5e7 / rate / 3600:.1f} h (learner "
                       f"{serial * 1e3:.3f} ms/transition, from the {n_max}-worker run)")
+            if not args.no_learner:
+                lr = bench_learner()
+                paper = lr["learner_cpu_ms"] / 1e3
+                rate = 1.0 / (cpu_s / 16 + paper)
+                print(f"learner at the paper's layout ({lr['n_envs']} envs x {lr['n_steps']} steps, batch "
+                      f"{lr['batch_size']}, {lr['n_epochs']} epochs, torch_threads {lr['torch_threads']}; "
+                      f"replay envs): {lr['learner_cpu_ms']:.3f} ms/transition (replay envs "
+                      f"{lr['replay_env_ms']:.3f} ms, subtracted)")
+                print(f"projection 16 free cores (16 workers x {lr['n_envs'] // 16} envs, that learner): "
+                      f"{rate:8.1f} transitions/s; 5e7 transitions in {5e7 / rate / 3600:.1f} h")
             print(f"5e7 transitions at the measured {n_max}-worker rate: "
                   f"{5e7 / runs[n_max]['tps'] / 3600:.1f} h on {cores} cores (at this load)")
     own, children = peak_rss_mb()
