@@ -23,8 +23,8 @@ buffers allocated once per call; the previous frame's pyramid and gradients come
 The window loops index the flat buffers with unsigned integers (a window's first pixel is never
 left of its level's padded block, since the pad exceeds the window): numba then emits no
 negative-index wraparound, and no array view per 16-pixel chunk, which cost more than the
-chunk's arithmetic (the KLT section -28 % on the hard 640 px scenes, the same results to the
-bit, docs/frontend.md).
+chunk's arithmetic (KLT calls -5 % at a 15 px window, -14 to -25 % at 21-41 px, where a row
+takes two or three chunks; the same results to the bit; docs/frontend.md).
 """
 
 from __future__ import annotations
