@@ -130,11 +130,21 @@ def _groups(url: Path) -> dict[str, bool]:
 
 
 def _killable(url: Path) -> bool:
-    """True once some output chunk is written but not every trajectory is complete."""
+    """True once some output chunk is written but not every trajectory is complete.
+
+    Polls a store another process is writing: zarr writes each ``zarr.json`` through a temporary
+    ``zarr.<uuid>.partial`` next to it, which a listing at that moment warns about (and which the
+    writer renames a moment later), so those warnings are silenced here."""
+    import warnings
+
+    from zarr.errors import ZarrUserWarning
+
     if not (url / "zarr.json").exists():
         return False
     try:
-        groups = _groups(url)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ZarrUserWarning)
+            groups = _groups(url)
     except Exception:  # metadata being written at this very moment
         return False
     chunks = list(url.glob("*/*/*/rgb/c/*"))
