@@ -260,11 +260,13 @@ def bench_learner(rollouts: int = 1) -> dict:
     c0 = time.process_time()
     model.learn(per * rollouts, callback=threads, reset_num_timesteps=False)
     cpu = time.process_time() - c0
-    actions = np.zeros((cfg.n_envs, 3), np.float32)
-    vec.reset()
+    # the envs' own stepping (DummyVecEnv's loop: the workers' side); VecMonitor stays with the learner
+    envs = vec.venv
+    actions = np.zeros((cfg.n_envs, *envs.action_space.shape), np.float32)
+    envs.reset()
     c1 = time.process_time()
     for _ in range(cfg.ppo.n_steps):
-        vec.step(actions)
+        envs.step(actions)
     env_cpu = (time.process_time() - c1) * rollouts
     n = per * rollouts
     vec.close()
