@@ -625,8 +625,71 @@ def decode_error(arr: zarr.Array, k: int, e: BaseException) -> IntegrityError:
     return IntegrityError(f"{store_name(arr)}: array {arr.path}: {detail} {_DAMAGED}", detail)
 
 
+def _local_chunk_file(arr: zarr.Array) -> tuple[Path, Any] | None:
+    """(array folder, numcodecs decoder) when :func:`read_chunk` may read ``arr``'s chunks itself:
+    a local store and this module's own layout, one chunk per time block (``chunks[1:] ==
+    shape[1:]``) and the codec chain ``bytes`` (little-endian) + blosc or zstd + ``crc32c``;
+    else None (zarr reads it)."""
+    import numcodecs
+
+    store_ = arr.store
+    if not isinstance(store_, zarr.storage.LocalStore) or arr.metadata.zarr_format != 3:
+        return None
+    if tuple(arr.chunks[1:]) != tuple(arr.shape[1:]):
+        return None
+    codecs = tuple(arr.metadata.codecs)
+    if len(codecs) != 3 or not isinstance(codecs[0], zc.BytesCodec) \
+            or not isinstance(codecs[2], zc.Crc32cCodec):
+        return None
+    if codecs[0].endian not in (None, zc.Endian.little):
+        return None
+    if isinstance(codecs[1], zc.BloscCodec):
+        decoder = numcodecs.Blosc()  # blosc frames describe their own type size and shuffle
+    elif isinstance(codecs[1], zc.ZstdCodec):
+        decoder = numcodecs.Zstd()
+    else:
+        return None
+    return Path(store_.root) / arr.path, decoder
+
+
+def _read_local_chunk(arr: zarr.Array, k: int, where: tuple[Path, Any]) -> np.ndarray:
+    """Chunk ``k`` of a :func:`_local_chunk_file` array: the file, its crc32c (4 bytes,
+    little-endian, after the compressed bytes, as zarr's ``crc32c`` codec writes it) and one
+    decode into a new array. Written here because zarr's read path costs more than the decode
+    itself for these chunks (its event-loop thread, codec thread pool and output copy: about
+    1 ms per 640 px training step), and the training env's loader reads a chunk of every array
+    per 8 frames."""
+    import google_crc32c
+
+    folder, decoder = where
+    coords = (int(k),) + (0,) * (arr.ndim - 1)
+    path = folder / arr.metadata.encode_chunk_key(coords)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise missing_chunk_error(arr, k) from None
+    except OSError as e:
+        raise decode_error(arr, k, e) from None
+    body = memoryview(data)[:-4]
+    if len(data) < 4 or google_crc32c.value(body) != int.from_bytes(data[-4:], "little"):
+        raise decode_error(arr, k, ValueError("Stored and computed checksum do not match"))
+    out = np.empty(arr.chunks, dtype=arr.dtype.newbyteorder("<") if arr.dtype.itemsize > 1 else arr.dtype)
+    try:
+        decoder.decode(body, out=out)
+    except MemoryError:
+        raise
+    except Exception as e:
+        raise decode_error(arr, k, e) from None
+    c, n = int(arr.chunks[0]), int(arr.shape[0])
+    rows = min(c, n - int(k) * c)
+    return out if rows == c else out[:rows]
+
+
 def read_chunk(arr: zarr.Array, k: int) -> np.ndarray:
     """Chunk ``k`` along time of ``arr`` as an array (frames ``k*c .. min((k+1)*c, T)``).
+
+    Arrays of a local store in this module's layout are read by :func:`_read_local_chunk`
+    (the same bytes, checksum and decoder as zarr's, without zarr's machinery); others by zarr.
 
     Raises:
         IntegrityError: the chunk is missing or fails to decode (checksum, codec or read error).
@@ -637,6 +700,9 @@ def read_chunk(arr: zarr.Array, k: int) -> np.ndarray:
         raise IndexError(f"{arr.path}: chunk {k} out of range")
     if n == 0:
         return np.asarray(arr[0:0])
+    local = _local_chunk_file(arr)
+    if local is not None:
+        return _read_local_chunk(arr, k, local)
     if not chunk_present(arr, k):
         raise missing_chunk_error(arr, k)
     try:

@@ -221,3 +221,34 @@ def test_codecs_are_named_per_array():
     assert store.codecs_for("images/blur", np.uint8) == store.CODECS["images"] + (store.CHECKSUM,)
     assert store.codecs_for("embed/x/nominal", np.float32) == store.CODECS["embed"] + (store.CHECKSUM,)
     assert store.codecs_for("valid", np.bool_)  # falls back by dtype
+
+
+def test_read_chunk_equals_zarrs_own_read_for_every_array(fixture_store):
+    """``read_chunk`` reads a local store's chunks itself (file, crc32c, one decode); zarr's own
+    read of the same frames is the reference: every array of the fixture store (uint8 zstd
+    images, float32 blosc flow, float64 records, bool masks), every chunk, the partial last
+    chunks included (39 flow rows in chunks of 8, 40 stamps in one chunk of 4096)."""
+    root = store.open_store(fixture_store)
+    arrays = [a for key in store.list_trajectories(root)
+              for _, a in root[key].members(max_depth=None) if isinstance(a, zarr.Array)]
+    assert len(arrays) >= 18
+    assert all(store._local_chunk_file(a) is not None for a in arrays)  # the path under test
+    partial = 0
+    for a in arrays:
+        c, n = int(a.chunks[0]), int(a.shape[0])
+        for k in range(-(-n // c)):
+            got, ref = store.read_chunk(a, k), np.asarray(a[k * c:min((k + 1) * c, n)])
+            assert got.dtype == ref.dtype and got.shape == ref.shape, (a.path, k)
+            np.testing.assert_array_equal(got, ref, err_msg=f"{a.path} chunk {k}")
+        partial += n % c != 0
+    assert partial >= 4
+
+
+def test_read_chunk_of_a_foreign_layout_goes_through_zarr(tmp_path):
+    """An array outside this module's layout (two chunks across a frame, no checksum) is read by
+    zarr, with the same values."""
+    group = zarr.open_group(str(tmp_path / "a.zarr"), mode="w")
+    arr = group.create_array("x", shape=(10, 4, 6), chunks=(4, 2, 6), dtype="f4", fill_value=0)
+    arr[:] = np.arange(240, dtype="f4").reshape(10, 4, 6)
+    assert store._local_chunk_file(arr) is None
+    np.testing.assert_array_equal(store.read_chunk(arr, 2), np.arange(240, dtype="f4").reshape(10, 4, 6)[8:])
