@@ -41,6 +41,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import gymnasium as gym
 import numpy as np
 
@@ -140,6 +141,10 @@ def bench_env(store: str, enc_dir: str, enc_id: str, steps: int, block: int, see
     from vo_rl.frontend import KLTFrontend
     from vo_rl.streams.splits import SplitConfig, resolve_split
 
+    # OpenCV on one thread, as in every training worker (``train._make_env(single_thread=True)``):
+    # with its default pool it would run the frontend's image operations on the second core,
+    # which n workers on n cores do not have, and its helper threads' CPU would count as the env's.
+    cv2.setNumThreads(1)
     refs = resolve_split([store], SplitConfig(), "train")
     actions = _actions(steps, seed)
     _plan(refs, enc_dir, enc_id, actions[:30], seed + 1)       # warm-up: numba, page cache
