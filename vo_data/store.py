@@ -626,7 +626,7 @@ def decode_error(arr: zarr.Array, k: int, e: BaseException) -> IntegrityError:
 
 
 def _local_chunk_file(arr: zarr.Array) -> tuple[Path, Any] | None:
-    """(array folder, numcodecs decoder) when :func:`read_chunk` may read ``arr``'s chunks itself:
+    """(store folder, numcodecs decoder) when :func:`read_chunk` may read ``arr``'s chunks itself:
     a local store and this module's own layout, one chunk per time block (``chunks[1:] ==
     shape[1:]``) and the codec chain ``bytes`` (little-endian) + blosc or zstd + ``crc32c``;
     else None (zarr reads it)."""
@@ -649,21 +649,20 @@ def _local_chunk_file(arr: zarr.Array) -> tuple[Path, Any] | None:
         decoder = numcodecs.Zstd()
     else:
         return None
-    return Path(store_.root) / arr.path, decoder
+    return Path(store_.root), decoder
 
 
-def _read_local_chunk(arr: zarr.Array, k: int, where: tuple[Path, Any]) -> np.ndarray:
-    """Chunk ``k`` of a :func:`_local_chunk_file` array: the file, its crc32c (4 bytes,
-    little-endian, after the compressed bytes, as zarr's ``crc32c`` codec writes it) and one
-    decode into a new array. Written here because zarr's read path costs more than the decode
+def _read_local_chunk(arr: zarr.Array, k: int, rows: int, where: tuple[Path, Any]) -> np.ndarray:
+    """The first ``rows`` frames of chunk ``k`` of a :func:`_local_chunk_file` array: the file
+    (:func:`chunk_key`), its crc32c (4 bytes, little-endian, after the compressed bytes, as
+    zarr's ``crc32c`` codec writes it) and one decode into a new array. Written here because zarr's read path costs more than the decode
     itself for these chunks (its event-loop thread, codec thread pool and output copy: about
     1 ms per 640 px training step), and the training env's loader reads a chunk of every array
     per 8 frames."""
     import google_crc32c
 
-    folder, decoder = where
-    coords = (int(k),) + (0,) * (arr.ndim - 1)
-    path = folder / arr.metadata.encode_chunk_key(coords)
+    root, decoder = where
+    path = root / chunk_key(arr, k)
     try:
         data = path.read_bytes()
     except FileNotFoundError:
@@ -680,9 +679,7 @@ def _read_local_chunk(arr: zarr.Array, k: int, where: tuple[Path, Any]) -> np.nd
         raise
     except Exception as e:
         raise decode_error(arr, k, e) from None
-    c, n = int(arr.chunks[0]), int(arr.shape[0])
-    rows = min(c, n - int(k) * c)
-    return out if rows == c else out[:rows]
+    return out if rows == out.shape[0] else out[:rows]
 
 
 def read_chunk(arr: zarr.Array, k: int) -> np.ndarray:
@@ -702,7 +699,7 @@ def read_chunk(arr: zarr.Array, k: int) -> np.ndarray:
         return np.asarray(arr[0:0])
     local = _local_chunk_file(arr)
     if local is not None:
-        return _read_local_chunk(arr, k, local)
+        return _read_local_chunk(arr, k, min(lo + c, n) - lo, local)
     if not chunk_present(arr, k):
         raise missing_chunk_error(arr, k)
     try:
