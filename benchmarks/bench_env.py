@@ -241,12 +241,12 @@ class ReplayEnv(gym.Env):
         return self._pool[self._t % len(self._pool)], 0.0, False, self._t % self._period == 0, {}
 
 
-def bench_learner(rollouts: int = 1) -> dict:
+def bench_learner() -> dict:
     """Learner CPU per transition at the paper's layout (``configs/train.yaml``: n_envs, n_steps,
     batch size, epochs, nets), on :class:`ReplayEnv` envs in one process: what the learner costs
     when the paper's 256 envs run on 16 workers (16 per worker), the serial share of the 16-core
-    projection. One warm-up rollout + update, then ``rollouts`` timed; the replay envs' own stepping
-    (timed alone) is subtracted."""
+    projection. One warm-up rollout + update, then one timed; the replay envs' own stepping (timed
+    alone) is subtracted."""
     from stable_baselines3 import PPO
     from stable_baselines3.common.logger import Logger
     from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
@@ -263,7 +263,7 @@ def bench_learner(rollouts: int = 1) -> dict:
     threads = TorchThreads(cfg.torch_threads)
     model.learn(per, callback=threads)
     c0 = time.process_time()
-    model.learn(per * rollouts, callback=threads, reset_num_timesteps=False)
+    model.learn(per, callback=threads, reset_num_timesteps=False)
     cpu = time.process_time() - c0
     # the envs' own stepping (DummyVecEnv's loop: the workers' side); VecMonitor stays with the learner
     envs = vec.venv
@@ -272,10 +272,9 @@ def bench_learner(rollouts: int = 1) -> dict:
     c1 = time.process_time()
     for _ in range(cfg.ppo.n_steps):
         envs.step(actions)
-    env_cpu = (time.process_time() - c1) * rollouts
-    n = per * rollouts
+    env_cpu = time.process_time() - c1
     vec.close()
-    return {"learner_cpu_ms": (cpu - env_cpu) / n * 1e3, "replay_env_ms": env_cpu / n * 1e3,
+    return {"learner_cpu_ms": (cpu - env_cpu) / per * 1e3, "replay_env_ms": env_cpu / per * 1e3,
             "n_envs": cfg.n_envs, "n_steps": cfg.ppo.n_steps, "batch_size": cfg.ppo.batch_size,
             "n_epochs": cfg.ppo.n_epochs, "torch_threads": cfg.torch_threads}
 
