@@ -1,4 +1,4 @@
-"""Tracking metrics of one frontend update against ground-truth optical flow (pure numpy).
+"""Tracking metrics of one frontend update against ground-truth optical flow.
 
 Exactly the seed paper's definitions ("RL-Training Rewards"):
 
@@ -102,11 +102,15 @@ def endpoint_errors(pts_xy: np.ndarray, prev_pts_xy: np.ndarray, flow_px: np.nda
     prev = np.asarray(prev_pts_xy, dtype=np.float64).reshape(-1, 2)
     if pts.shape != prev.shape:
         raise ValueError(f"pts {pts.shape} and prev_pts {prev.shape} differ in shape")
-    f, valid = sample_flow_bilinear(flow_px, flow_mask, prev)
-    e = np.full(pts.shape[0], np.nan)
-    if valid.any():
-        e[valid] = np.linalg.norm(pts[valid] - (prev[valid] + f[valid]), axis=1)
-    e[~np.isfinite(pts).all(1)] = np.nan
+    flow_px = np.asarray(flow_px)
+    flow_mask = np.asarray(flow_mask)
+    if flow_mask.ndim != 2 or flow_px.shape != flow_mask.shape + (2,):
+        raise ValueError(f"flow_px shape {flow_px.shape} does not match flow_mask {flow_mask.shape}")
+    from vo_rl.scoring._metric_kernels import endpoint_errors_kernel
+
+    # sample_flow_bilinear's sample, then || pts - (prev + f) ||, one point at a time
+    e = np.empty(pts.shape[0])
+    endpoint_errors_kernel(pts, prev, flow_px, flow_mask, e)
     return e
 
 
@@ -154,17 +158,15 @@ def coverage(pts_xy: np.ndarray, epe_px: np.ndarray, width: int, height: int) ->
     Returns:
         C in [0, 1].
     """
+    from vo_rl.scoring._metric_kernels import covered_cells_kernel
+
     pts = np.asarray(pts_xy, dtype=np.float64).reshape(-1, 2)
     e = np.asarray(epe_px, dtype=np.float64).reshape(-1)
-    with np.errstate(invalid="ignore"):
-        good = np.isfinite(e) & (e < COVERAGE_EPE_PX) & np.isfinite(pts).all(1)
-    p = pts[good]
+    if e.shape[0] != pts.shape[0]:
+        raise ValueError(f"pts {pts.shape} and epe {e.shape} differ in length")
     g = COVERAGE_GRID
-    cx = np.floor((p[:, 0] + 0.5) * g / width).astype(np.int64)
-    cy = np.floor((p[:, 1] + 0.5) * g / height).astype(np.int64)
-    keep = (cx >= 0) & (cx < g) & (cy >= 0) & (cy < g)
-    cells = np.unique(cy[keep] * g + cx[keep])
-    return cells.size / float(g * g)
+    # cell of (x, y): floor((x + 0.5) g / width), floor((y + 0.5) g / height)
+    return covered_cells_kernel(pts, e, int(width), int(height), g, COVERAGE_EPE_PX) / float(g * g)
 
 
 def coverage_reward(c: float) -> float:

@@ -122,3 +122,74 @@ def test_coverage_reward_saturates():
     ys = (np.arange(20) // 8) * 8 + 3.0
     c = M.coverage(np.c_[xs, ys], np.zeros(20), 64, 64)
     assert c == pytest.approx(20 / 64) and M.coverage_reward(c) == 1.0
+
+
+# -- the numba kernels against the numpy formulation they replace ---------------------------
+
+def _epe_numpy(pts, prev, flow, mask):
+    """endpoint_errors as numpy array operations: sample_flow_bilinear, then the norm."""
+    pts = np.asarray(pts, np.float64).reshape(-1, 2)
+    prev = np.asarray(prev, np.float64).reshape(-1, 2)
+    f, valid = M.sample_flow_bilinear(flow, mask, prev)
+    e = np.full(pts.shape[0], np.nan)
+    if valid.any():
+        e[valid] = np.linalg.norm(pts[valid] - (prev[valid] + f[valid]), axis=1)
+    e[~np.isfinite(pts).all(1)] = np.nan
+    return e
+
+
+def _coverage_numpy(pts, e, width, height):
+    pts = np.asarray(pts, np.float64).reshape(-1, 2)
+    with np.errstate(invalid="ignore"):
+        good = np.isfinite(e) & (e < M.COVERAGE_EPE_PX) & np.isfinite(pts).all(1)
+    p, g = pts[good], M.COVERAGE_GRID
+    with np.errstate(invalid="ignore", over="ignore"):
+        cx = np.floor((p[:, 0] + 0.5) * g / width).astype(np.int64)
+        cy = np.floor((p[:, 1] + 0.5) * g / height).astype(np.int64)
+    keep = (cx >= 0) & (cx < g) & (cy >= 0) & (cy < g)
+    return np.unique(cy[keep] * g + cx[keep]).size / float(g * g)
+
+
+def _random_case(rng, dtype):
+    h, w = int(rng.integers(2, 40)), int(rng.integers(2, 40))
+    flow = rng.normal(0, rng.choice([0.5, 5.0, 40.0]), (h, w, 2)).astype(dtype)
+    bad = rng.random((h, w, 2)) < 0.02
+    flow[bad] = rng.choice([np.nan, np.inf, -np.inf], int(bad.sum()))
+    mask = np.where(rng.random((h, w)) < 0.05, rng.choice([1, 10, 100, 200], (h, w)), 0).astype(np.uint8)
+    n = int(rng.integers(0, 60))
+    prev = np.column_stack([rng.uniform(-2, w + 1, n), rng.uniform(-2, h + 1, n)])
+    # points on pixel centres and on the last row/column, where the base is clamped
+    on = rng.random(n) < 0.3
+    prev[on] = np.column_stack([rng.integers(0, w, n), rng.integers(0, h, n)])[on]
+    prev[rng.random(n) < 0.1, 0] = w - 1
+    prev[rng.random(n) < 0.1, 1] = h - 1
+    prev[rng.random(n) < 0.05] = np.nan
+    pts = prev + rng.normal(0, 3, (n, 2))
+    pts[rng.random(n) < 0.05, 1] = np.inf
+    return pts, prev, flow, mask
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_endpoint_errors_equal_the_numpy_formulation_bit_for_bit(dtype):
+    rng = np.random.default_rng(7)
+    for _ in range(300):
+        pts, prev, flow, mask = _random_case(rng, dtype)
+        got, want = M.endpoint_errors(pts, prev, flow, mask), _epe_numpy(pts, prev, flow, mask)
+        assert np.array_equal(np.isnan(got), np.isnan(want))
+        assert np.array_equal(got[~np.isnan(got)], want[~np.isnan(want)])
+
+
+def test_coverage_equals_the_numpy_formulation():
+    rng = np.random.default_rng(8)
+    for _ in range(300):
+        w, h = int(rng.integers(8, 700)), int(rng.integers(8, 700))
+        n = int(rng.integers(0, 200))
+        pts = np.column_stack([rng.uniform(-3, w + 2, n), rng.uniform(-3, h + 2, n)])
+        pts[rng.random(n) < 0.05] = rng.choice([np.nan, np.inf, 1e300, -1e300])
+        # exactly on cell edges: (x + 0.5) g / w an integer
+        edge = rng.random(n) < 0.2
+        pts[edge, 0] = rng.integers(0, 9, int(edge.sum())) * w / M.COVERAGE_GRID - 0.5
+        e = rng.uniform(0, 8, n)
+        e[rng.random(n) < 0.1] = np.nan
+        e[rng.random(n) < 0.1] = M.COVERAGE_EPE_PX
+        assert M.coverage(pts, e, w, h) == _coverage_numpy(pts, e, w, h)
