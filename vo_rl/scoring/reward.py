@@ -102,7 +102,11 @@ def combine(per_update: Sequence[UpdateMetrics], tau_hat_ms: float, reward_cfg: 
     """Assemble a step's reward from its updates' metrics and its modelled runtime."""
     if not per_update:
         raise ValueError("a decision step needs at least one frontend update")
-    mean = lambda f: float(np.mean([f(m) for m in per_update]))  # noqa: E731
+    if len(per_update) == 1:  # the training env's K = 1: the mean of one value is that value
+        only = per_update[0]
+        mean = lambda f: float(f(only))  # noqa: E731
+    else:
+        mean = lambda f: float(np.mean([f(m) for m in per_update]))  # noqa: E731
     d, r_comp, over = budget_terms(tau_hat_ms, reward_cfg, runtime_cfg)
     r_track, r_cov = mean(lambda m: m.terms.r_track), mean(lambda m: m.r_cov)
     return StepReward(reward=r_track + r_cov + r_comp, r_track=r_track, r_cov=r_cov,

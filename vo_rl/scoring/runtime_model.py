@@ -75,9 +75,24 @@ class RuntimeModelConfig:
         return cls(**{n: float(v) for n, v in zip(COEF_NAMES, c)}, **kwargs)
 
 
+def _one_value(v) -> float | None:
+    """``v`` as a float when it is a Python number or a one-element list of one, else None."""
+    if type(v) is list and len(v) == 1:
+        v = v[0]
+    if isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool):
+        return float(v)
+    return None
+
+
 def design_matrix(n_klt: np.ndarray, patch_size_px: np.ndarray, n_ransac: np.ndarray,
                   N_ransac: np.ndarray) -> np.ndarray:
     """(N, 7) float64 regressors [1, n_klt, w^2, n_klt w^2, n_ransac, N_ransac, n_ransac N_ransac]."""
+    one = _one_value(n_klt), _one_value(patch_size_px), _one_value(n_ransac), _one_value(N_ransac)
+    if None not in one:
+        # one update (every env step): the same float64 products, without numpy's broadcasting
+        nk, w, nr, Nr = one
+        w2 = w * w
+        return np.array([[1.0, nk, w2, nk * w2, nr, Nr, nr * Nr]])
     nk, w, nr, Nr = (np.asarray(v, dtype=np.float64).reshape(-1)
                      for v in np.broadcast_arrays(n_klt, patch_size_px, n_ransac, N_ransac))
     w2 = w * w
