@@ -134,6 +134,7 @@ class RegimeStream:
         self._executor = ThreadPoolExecutor(1, thread_name_prefix="vo-rl-prefetch") if cfg.prefetch else None
         self._groups: dict[tuple[str, str], Any] = {}
         self._roots: dict[str, Any] = {}
+        self._arrays: dict[tuple[str, str, str], Any] = {}
         self.reseed(seed)
 
     # -- planning ------------------------------------------------------------------------------
@@ -173,15 +174,25 @@ class RegimeStream:
             self._groups[gk] = self._roots[ref.store][ref.key]
         return self._groups[gk]
 
-    def _reader(self, seq: _Sequence, path: str) -> ChunkReader | None:
-        """The reader of ``path`` in ``seq``'s trajectory (None, remembered, if it is absent)."""
-        if path not in seq.readers:
-            group = self._group(seq.ref)
+    def _array(self, ref: TrajRef, path: str) -> Any:
+        """The array ``path`` of ``ref``'s trajectory, or None if it is absent, incomplete or (an
+        embedding cache) stale; opened and checked once per stream, since a trajectory is
+        played many times and opening an array reads its metadata."""
+        ak = (ref.store, ref.key, path)
+        if ak not in self._arrays:
+            group = self._group(ref)
             if path.startswith(EMBED_GROUP + "/"):   # a stale embedding cache is no cache
                 ok = embedding_is_current(group, self.encoder_id, Regime(path.rsplit("/", 1)[1]))
             else:
                 ok = vstore.is_array_complete(group, path)
-            seq.readers[path] = ChunkReader(group[path], self._executor) if ok else None
+            self._arrays[ak] = group[path] if ok else None
+        return self._arrays[ak]
+
+    def _reader(self, seq: _Sequence, path: str) -> ChunkReader | None:
+        """The reader of ``path`` in ``seq``'s trajectory (None, remembered, if it is absent)."""
+        if path not in seq.readers:
+            array = self._array(seq.ref, path)
+            seq.readers[path] = None if array is None else ChunkReader(array, self._executor)
         return seq.readers[path]
 
     def _image_readers(self, seq: _Sequence, regime: Regime) -> list[ChunkReader]:
