@@ -610,7 +610,28 @@ def _tree_digest(root: Path, decode_png: bool = False) -> str:
     return h.hexdigest()
 
 
+# The hashes were taken where numpy dispatches its float64 ufuncs (sin, cos, ...) to AVX2 code.
+# Where it has AVX-512 kernels for them they differ in the last bit (a quaternion of a written
+# pose moves by 1e-17), so there the test reruns itself with those kernels off.
+_NUMPY_BEYOND_AVX2 = ("X86_V4", "AVX512_ICL", "AVX512_SPR")
+
+
+def _numpy_dispatches_beyond_avx2() -> bool:
+    from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+
+    return any(__cpu_features__.get(t, False) for t in _NUMPY_BEYOND_AVX2 if t in __cpu_dispatch__)
+
+
 def test_easy_fixtures_are_byte_identical_to_before_hard_scenes(tmp_path):
+    if _numpy_dispatches_beyond_avx2():
+        if os.environ.get("NPY_DISABLE_CPU_FEATURES"):
+            pytest.fail("numpy still dispatches to AVX-512 kernels with NPY_DISABLE_CPU_FEATURES set")
+        env = {**os.environ, "NPY_DISABLE_CPU_FEATURES": " ".join(_NUMPY_BEYOND_AVX2)}
+        r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                            f"{__file__}::test_easy_fixtures_are_byte_identical_to_before_hard_scenes"],
+                           env=env, capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-2000:]
+        return
     for (seed, env, index), want in EASY_RENDERS_BEFORE_HARD.items():
         f = fixture(seed, env, index, 64)
         h = hashlib.sha256()
