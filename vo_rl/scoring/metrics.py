@@ -34,6 +34,14 @@ COVERAGE_EPE_PX = 5.0
 COVERAGE_SATURATION = 0.3
 
 
+def _flow_and_mask(flow_px: np.ndarray, flow_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``flow_px`` (H, W, 2) and ``flow_mask`` (H, W) as arrays; ValueError if the shapes differ."""
+    flow_px, flow_mask = np.asarray(flow_px), np.asarray(flow_mask)
+    if flow_mask.ndim != 2 or flow_px.shape != flow_mask.shape + (2,):
+        raise ValueError(f"flow_px shape {flow_px.shape} does not match flow_mask {flow_mask.shape}")
+    return flow_px, flow_mask
+
+
 def sample_flow_bilinear(flow_px: np.ndarray, flow_mask: np.ndarray,
                          pts_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Bilinear sample of a flow field at sub-pixel points, with the paper's validity rule.
@@ -50,12 +58,9 @@ def sample_flow_bilinear(flow_px: np.ndarray, flow_mask: np.ndarray,
         (flow_at (N, 2) float64 with NaN where invalid, valid (N,) bool). A sample is valid when
         all four bilinear neighbours lie inside the image, have mask 0 and finite flow.
     """
-    flow_px = np.asarray(flow_px)
-    flow_mask = np.asarray(flow_mask)
+    flow_px, flow_mask = _flow_and_mask(flow_px, flow_mask)
     pts = np.asarray(pts_xy, dtype=np.float64).reshape(-1, 2)
     h, w = flow_mask.shape
-    if flow_px.shape != (h, w, 2):
-        raise ValueError(f"flow_px shape {flow_px.shape} does not match flow_mask {flow_mask.shape}")
     n = pts.shape[0]
     out = np.full((n, 2), np.nan)
     x, y = pts[:, 0], pts[:, 1]
@@ -102,10 +107,7 @@ def endpoint_errors(pts_xy: np.ndarray, prev_pts_xy: np.ndarray, flow_px: np.nda
     prev = np.asarray(prev_pts_xy, dtype=np.float64).reshape(-1, 2)
     if pts.shape != prev.shape:
         raise ValueError(f"pts {pts.shape} and prev_pts {prev.shape} differ in shape")
-    flow_px = np.asarray(flow_px)
-    flow_mask = np.asarray(flow_mask)
-    if flow_mask.ndim != 2 or flow_px.shape != flow_mask.shape + (2,):
-        raise ValueError(f"flow_px shape {flow_px.shape} does not match flow_mask {flow_mask.shape}")
+    flow_px, flow_mask = _flow_and_mask(flow_px, flow_mask)
     from vo_rl.scoring._metric_kernels import endpoint_errors_kernel
 
     # sample_flow_bilinear's sample, then || pts - (prev + f) ||, one point at a time
