@@ -655,10 +655,10 @@ def _local_chunk_file(arr: zarr.Array) -> tuple[Path, Any] | None:
 def _read_local_chunk(arr: zarr.Array, k: int, rows: int, where: tuple[Path, Any]) -> np.ndarray:
     """The first ``rows`` frames of chunk ``k`` of a :func:`_local_chunk_file` array: the file
     (:func:`chunk_key`), its crc32c (4 bytes, little-endian, after the compressed bytes, as
-    zarr's ``crc32c`` codec writes it) and one decode into a new array. Written here because zarr's read path costs more than the decode
-    itself for these chunks (its event-loop thread, codec thread pool and output copy: about
-    1 ms per 640 px training step), and the training env's loader reads a chunk of every array
-    per 8 frames."""
+    zarr's ``crc32c`` codec writes it) and one decode into a new array. Written here because
+    zarr's read path costs more than the decode itself for these chunks (its event-loop thread,
+    codec thread pool and output copy: about 1 ms per 640 px training step), and the training
+    env's loader reads a chunk of every array per 8 frames."""
     import google_crc32c
 
     root, decoder = where
