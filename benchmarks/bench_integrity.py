@@ -50,7 +50,7 @@ def _convert(raw: Path, out: Path, checksum: bool) -> tuple[float, float]:
     shutil.rmtree(out, ignore_errors=True)
     real = store.codecs_for
     if not checksum:
-        store.codecs_for = lambda name, dtype: real(name, dtype)[:-1]
+        store.codecs_for = lambda name, dtype, overrides=None: real(name, dtype, overrides)[:-1]
     try:
         return _timed(lambda: convert(raw, out, ConvertConfig(), show_progress=False))
     finally:

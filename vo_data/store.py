@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import warnings
 from concurrent.futures import Future, Executor
 from pathlib import Path
@@ -102,6 +103,12 @@ CODECS: dict[str, tuple[Any, ...]] = {
     "images": (zc.ZstdCodec(level=1),),  # 8-bit frames like rgb
     "embed": (_blosc("lz4", 5, "shuffle"),),
 }
+# Re-rendered stores (`vo-data upsample`) store ``flow_px`` without a compressor: rendered flow is
+# full-precision float32, which byte-shuffled lz4 shrinks only 1.3x, while the training env reads a
+# flow chunk per 8 transitions. An uncompressed chunk is read by mapping its file and checking its
+# crc32c (1.8 ms per 8-frame 640 px chunk, against 6.4 ms to read, check and decode the lz4 one;
+# docs/convert.md, "Compression"). Converted (PNG-quantised) flow keeps lz4: it shrinks 3x there.
+RERENDERED_CODECS: dict[str, tuple[Any, ...]] = {"flow_px": ()}
 _FALLBACK_INT = (zc.ZstdCodec(level=3),)
 _FALLBACK_FLOAT = (_blosc("lz4", 5, "shuffle"),)
 
@@ -146,11 +153,15 @@ def is_camera_imu(group: zarr.Group) -> bool:
     return group.attrs.get("kind") == KIND_CAMERA_IMU
 
 
-def codecs_for(name: str, dtype: np.dtype) -> tuple[Any, ...]:
+def codecs_for(name: str, dtype: np.dtype,
+               overrides: Mapping[str, tuple[Any, ...]] | None = None) -> tuple[Any, ...]:
     """The compressors an array called ``name`` (maybe nested, ``images/blur``) gets, followed by
-    the :data:`CHECKSUM` codec (a crc32c of the compressed bytes, checked on every read)."""
+    the :data:`CHECKSUM` codec (a crc32c of the compressed bytes, checked on every read).
+    ``overrides`` (e.g. :data:`RERENDERED_CODECS`) replaces :data:`CODECS` for the names it has."""
     head = name.split("/")[0]
-    if name in CODECS:
+    if overrides and name in overrides:
+        chain = overrides[name]
+    elif name in CODECS:
         chain = CODECS[name]
     elif head in CODECS:
         chain = CODECS[head]
@@ -408,7 +419,8 @@ def _json_clean(value: Any) -> Any:
 
 
 def _create_array(group: zarr.Group, name: str, shape: tuple[int, ...], dtype: Any, chunk_frames: int,
-                  attrs: Mapping[str, Any] | None = None) -> zarr.Array:
+                  attrs: Mapping[str, Any] | None = None,
+                  codecs: Mapping[str, tuple[Any, ...]] | None = None) -> zarr.Array:
     dtype = np.dtype(dtype)
     shape = tuple(int(s) for s in shape)
     parent = group
@@ -417,7 +429,7 @@ def _create_array(group: zarr.Group, name: str, shape: tuple[int, ...], dtype: A
         parent = parent.require_group(h)
     chunks = (time_chunk(name, shape, chunk_frames),) + shape[1:]
     return parent.create_array(
-        leaf, shape=shape, dtype=dtype, chunks=chunks, compressors=codecs_for(name, dtype),
+        leaf, shape=shape, dtype=dtype, chunks=chunks, compressors=codecs_for(name, dtype, codecs),
         fill_value=0, attributes=_json_clean(dict(attrs or {})), overwrite=True,
     )
 
@@ -436,6 +448,7 @@ def begin_trajectory(
     arrays: Mapping[str, tuple[tuple[int, ...], Any]],
     chunk_frames: int = DEFAULT_CHUNK_FRAMES,
     array_attrs: Mapping[str, Mapping[str, Any]] | None = None,
+    codecs: Mapping[str, tuple[Any, ...]] | None = None,
 ) -> zarr.Group:
     """Create (or re-create, dropping an interrupted run's leftovers) an incomplete trajectory group.
 
@@ -447,6 +460,8 @@ def begin_trajectory(
         arrays: name -> (shape, dtype) of the arrays to create (usually :func:`base_arrays`).
         chunk_frames: frames per chunk of per-frame images.
         array_attrs: name -> attrs of those arrays that carry some (default: none do).
+        codecs: name -> compressors for arrays that differ from :data:`CODECS`
+            (:func:`codecs_for`'s ``overrides``).
     Raises:
         ValueError: the group at ``key`` is complete (caller bug: check :func:`is_complete` first),
             or attrs lack a required key.
@@ -464,7 +479,8 @@ def begin_trajectory(
     full.setdefault("stages", [])
     group = parent.create_group(name, overwrite=True, attributes=full)
     for array_name, (shape, dtype) in arrays.items():
-        _create_array(group, array_name, shape, dtype, chunk_frames, (array_attrs or {}).get(array_name))
+        _create_array(group, array_name, shape, dtype, chunk_frames, (array_attrs or {}).get(array_name),
+                      codecs)
     return group
 
 
@@ -626,10 +642,10 @@ def decode_error(arr: zarr.Array, k: int, e: BaseException) -> IntegrityError:
 
 
 def _local_chunk_file(arr: zarr.Array) -> tuple[Path, Any] | None:
-    """(store folder, numcodecs decoder) when :func:`read_chunk` may read ``arr``'s chunks itself:
-    a local store and this module's own layout, one chunk per time block (``chunks[1:] ==
-    shape[1:]``) and the codec chain ``bytes`` (little-endian) + blosc or zstd + ``crc32c``;
-    else None (zarr reads it)."""
+    """(store folder, numcodecs decoder or None) when :func:`read_chunk` may read ``arr``'s chunks
+    itself: a local store and this module's own layout, one chunk per time block (``chunks[1:] ==
+    shape[1:]``) and the codec chain ``bytes`` (little-endian) + blosc or zstd + ``crc32c``, or
+    ``bytes`` + ``crc32c`` (uncompressed: decoder None); else None (zarr reads it)."""
     import numcodecs
 
     store_ = arr.store
@@ -638,12 +654,14 @@ def _local_chunk_file(arr: zarr.Array) -> tuple[Path, Any] | None:
     if tuple(arr.chunks[1:]) != tuple(arr.shape[1:]):
         return None
     codecs = tuple(arr.metadata.codecs)
-    if len(codecs) != 3 or not isinstance(codecs[0], zc.BytesCodec) \
-            or not isinstance(codecs[2], zc.Crc32cCodec):
+    if len(codecs) not in (2, 3) or not isinstance(codecs[0], zc.BytesCodec) \
+            or not isinstance(codecs[-1], zc.Crc32cCodec):
         return None
     if codecs[0].endian not in (None, zc.Endian.little):
         return None
-    if isinstance(codecs[1], zc.BloscCodec):
+    if len(codecs) == 2:
+        decoder = None
+    elif isinstance(codecs[1], zc.BloscCodec):
         decoder = numcodecs.Blosc()  # blosc frames describe their own type size and shuffle
     elif isinstance(codecs[1], zc.ZstdCodec):
         decoder = numcodecs.Zstd()
@@ -652,10 +670,43 @@ def _local_chunk_file(arr: zarr.Array) -> tuple[Path, Any] | None:
     return Path(store_.root), decoder
 
 
+def _chunk_dtype(arr: zarr.Array) -> np.dtype:
+    return arr.dtype.newbyteorder("<") if arr.dtype.itemsize > 1 else arr.dtype
+
+
+def _map_raw_chunk(arr: zarr.Array, k: int, path: Path) -> np.ndarray:
+    """Chunk ``k`` of an uncompressed array (codecs ``bytes`` + ``crc32c``) as a read-only view of
+    its file mapped into memory, after checking its size and crc32c. The mapping is of the file's
+    inode: zarr replaces a chunk by writing a new file and renaming it over the old one, so a
+    rewrite under a reader leaves the reader's view as it was."""
+    import mmap
+
+    import google_crc32c
+
+    dtype = _chunk_dtype(arr)
+    nbytes = int(np.prod(arr.chunks)) * dtype.itemsize
+    try:
+        with open(path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            if size != nbytes + 4:
+                raise decode_error(arr, k, ValueError(
+                    f"the file has {size} bytes; expected {nbytes + 4} (an uncompressed chunk and its checksum)"))
+            mapped = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+    except FileNotFoundError:
+        raise missing_chunk_error(arr, k) from None
+    except OSError as e:
+        raise decode_error(arr, k, e) from None
+    body = memoryview(mapped)[:nbytes]
+    if google_crc32c.value(body) != int.from_bytes(mapped[nbytes:], "little"):
+        raise decode_error(arr, k, ValueError("Stored and computed checksum do not match"))
+    return np.frombuffer(body, dtype=dtype).reshape(arr.chunks)
+
+
 def _read_local_chunk(arr: zarr.Array, k: int, rows: int, where: tuple[Path, Any]) -> np.ndarray:
     """The first ``rows`` frames of chunk ``k`` of a :func:`_local_chunk_file` array: the file
     (:func:`chunk_key`), its crc32c (4 bytes, little-endian, after the compressed bytes, as
-    zarr's ``crc32c`` codec writes it) and one decode into a new array. Written here because
+    zarr's ``crc32c`` codec writes it) and one decode into a new array; an uncompressed chunk is
+    mapped, not read (:func:`_map_raw_chunk`; the array is read-only). Written here because
     zarr's read path costs more than the decode itself for these chunks (its event-loop thread,
     codec thread pool and output copy: about 1 ms per 640 px training step), and the training
     env's loader reads a chunk of every array per 8 frames."""
@@ -663,6 +714,9 @@ def _read_local_chunk(arr: zarr.Array, k: int, rows: int, where: tuple[Path, Any
 
     root, decoder = where
     path = root / chunk_key(arr, k)
+    if decoder is None:
+        out = _map_raw_chunk(arr, k, path)
+        return out if rows == out.shape[0] else out[:rows]
     try:
         data = path.read_bytes()
     except FileNotFoundError:
@@ -672,7 +726,7 @@ def _read_local_chunk(arr: zarr.Array, k: int, rows: int, where: tuple[Path, Any
     body = memoryview(data)[:-4]
     if len(data) < 4 or google_crc32c.value(body) != int.from_bytes(data[-4:], "little"):
         raise decode_error(arr, k, ValueError("Stored and computed checksum do not match"))
-    out = np.empty(arr.chunks, dtype=arr.dtype.newbyteorder("<") if arr.dtype.itemsize > 1 else arr.dtype)
+    out = np.empty(arr.chunks, dtype=_chunk_dtype(arr))
     try:
         decoder.decode(body, out=out)
     except MemoryError:

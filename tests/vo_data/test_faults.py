@@ -299,7 +299,7 @@ def test_damaged_chunk_through_the_training_loader(tmp_path):
 def test_schema_1_store_without_checksums_still_reads(tmp_path, monkeypatch, capsys):
     url = tmp_path / "old.zarr"
     monkeypatch.setattr(store, "CHECKSUM", None)
-    monkeypatch.setattr(store, "codecs_for", lambda name, dtype: (zarr.codecs.ZstdCodec(level=1),))
+    monkeypatch.setattr(store, "codecs_for", lambda name, dtype, overrides=None: (zarr.codecs.ZstdCodec(level=1),))
     raw = tmp_path / "raw"
     contents = write_raw(raw, frames=4, height=8, width=8)
     convert(raw, url, ConvertConfig(chunk_frames=2), show_progress=False)

@@ -244,6 +244,82 @@ def test_read_chunk_equals_zarrs_own_read_for_every_array(fixture_store):
     assert partial >= 4
 
 
+def _raw_flow_group(tmp_path, t=19, h=6, w=8, chunk=4):
+    """A trajectory whose ``flow_px`` is stored uncompressed (:data:`store.RERENDERED_CODECS`,
+    as `vo-data upsample` writes it), every chunk written; 18 flow rows in chunks of 4."""
+    root = store.create_store(tmp_path / "raw.zarr")
+    g = store.begin_trajectory(root, KEY, _attrs(w, h), store.base_arrays(t, h, w), chunk,
+                               codecs=store.RERENDERED_CODECS)
+    data = _data(t, h, w, seed=3)
+    _write_all(g, data, chunk)
+    return g, data
+
+
+def test_rerendered_flow_is_stored_uncompressed_with_its_checksum(tmp_path):
+    g, _ = _raw_flow_group(tmp_path)
+    chain = tuple(g["flow_px"].metadata.codecs)
+    assert [type(c) for c in chain] == [zarr.codecs.BytesCodec, zarr.codecs.Crc32cCodec]
+    assert store._local_chunk_file(g["flow_px"])[1] is None  # read by mapping, not decoding
+    for name in ("flow_mask", "depth_m", "rgb"):  # the others keep CODECS
+        got = [type(c) for c in g[name].compressors]
+        assert got == [type(c) for c in store.codecs_for(name, g[name].dtype)], name
+    assert store.codecs_for("flow_px", np.float32) == store.CODECS["flow_px"] + (store.CHECKSUM,)
+
+
+def test_an_uncompressed_chunk_reads_as_zarr_reads_it_and_is_read_only(tmp_path):
+    """Every chunk, the partial last one included, against zarr's own read; the values are the
+    written ones; the view is read-only (it maps the file)."""
+    g, data = _raw_flow_group(tmp_path)
+    arr = g["flow_px"]
+    c, n = int(arr.chunks[0]), int(arr.shape[0])
+    assert n % c != 0
+    for k in range(-(-n // c)):
+        got = store.read_chunk(arr, k)
+        ref = np.asarray(arr[k * c:min((k + 1) * c, n)])
+        assert got.dtype == ref.dtype and got.shape == ref.shape, k
+        np.testing.assert_array_equal(got, ref, err_msg=f"chunk {k}")
+        np.testing.assert_array_equal(got, data["flow_px"][k * c:(k + 1) * c])
+        assert not got.flags.writeable
+        with pytest.raises(ValueError):
+            got[0, 0, 0, 0] = 1.0
+
+
+def test_a_damaged_uncompressed_chunk_is_refused(tmp_path):
+    g, _ = _raw_flow_group(tmp_path)
+    arr = g["flow_px"]
+    path = tmp_path / "raw.zarr" / store.chunk_key(arr, 1)
+    good = path.read_bytes()
+    assert len(good) == int(np.prod(arr.chunks)) * 4 + 4
+    flipped = bytearray(good)
+    flipped[17] ^= 0x01
+    path.write_bytes(bytes(flipped))
+    with pytest.raises(store.IntegrityError, match=r"chunk 1 .*checksum mismatch"):
+        store.read_chunk(arr, 1)
+    path.write_bytes(good[:-9])
+    with pytest.raises(store.IntegrityError, match=rf"chunk 1 .*has {len(good) - 9} bytes; expected {len(good)}"):
+        store.read_chunk(arr, 1)
+    path.write_bytes(b"")
+    with pytest.raises(store.IntegrityError, match="chunk 1"):
+        store.read_chunk(arr, 1)
+    path.unlink()
+    with pytest.raises(store.IntegrityError, match="chunk 1 .*is missing"):
+        store.read_chunk(arr, 1)
+    path.write_bytes(good)
+    np.testing.assert_array_equal(store.read_chunk(arr, 1), np.asarray(arr[4:8]))
+
+
+def test_a_mapped_chunk_keeps_its_values_when_the_chunk_is_rewritten(tmp_path):
+    """zarr writes a chunk to a new file and renames it over the old one, so a view a reader
+    holds is of the old file: it keeps the old values, and the next read sees the new ones."""
+    g, data = _raw_flow_group(tmp_path)
+    arr = g["flow_px"]
+    held = store.read_chunk(arr, 0)
+    before = held.copy()
+    store.write_frames(arr, 0, -data["flow_px"][:4] - 1.0)
+    np.testing.assert_array_equal(held, before)
+    np.testing.assert_array_equal(store.read_chunk(arr, 0), -data["flow_px"][:4] - 1.0)
+
+
 def test_read_chunk_of_a_foreign_layout_goes_through_zarr(tmp_path):
     """An array outside this module's layout (two chunks across a frame, no checksum) is read by
     zarr, with the same values."""

@@ -103,6 +103,8 @@ def test_store_40hz_equals_in_memory_render_and_records_provenance(tmp_path):
     assert attrs["rate_hz"] == 40.0 and attrs["source_rate_hz"] == 10.0 and attrs["complete"] is True
     assert attrs["source_store"] == str(Path(src).resolve()) and attrs["source_trajectory"] == key
     assert [s["name"] for s in attrs["stages"]] == ["synthetic", "upsample"]
+    # re-rendered flow is stored without a compressor (store.RERENDERED_CODECS)
+    assert [type(c) for c in grp["flow_px"].metadata.codecs] == [zarr.codecs.BytesCodec, zarr.codecs.Crc32cCodec]
     assert attrs["stages"][-1]["config"] == stage_config(UpsampleConfig(rate_hz=40.0))
     assert grp["rgb"].chunks[0] == 3  # the source's chunking
     # a rerun skips it; other options on the same OUT are refused

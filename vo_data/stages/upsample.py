@@ -170,7 +170,8 @@ def _write(src, out_root, task: UpsampleTask, progress: Callable[[int], None] | 
                  stages=list(src.attrs.get("stages", [])))
     arrays = {**store.base_arrays(t, h, w), "valid": ((t, h, w), np.dtype(bool)),
               "source_index": ((t,), np.dtype(np.float64))}
-    group = store.begin_trajectory(out_root, task.key, attrs, arrays, int(src["rgb"].chunks[0]))
+    group = store.begin_trajectory(out_root, task.key, attrs, arrays, int(src["rgb"].chunks[0]),
+                                   codecs=store.RERENDERED_CODECS)
     store.write_frames(group["stamp_s"], 0, stamp_out)
     store.write_frames(group["source_index"], 0, source_index)
     store.write_frames(group["T_world_cam"], 0, interpolate_poses(T_src, stamp_src, stamp_out, source_index))
