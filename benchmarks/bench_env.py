@@ -24,11 +24,12 @@
 
 Prints peak RSS (this process and its children) and the load average. Small defaults finish in
 a few minutes on an idle 2-core machine; ``--size 640 --steps 2000`` is closer to TartanAirV2.
-``--store S --encoder E`` reuse a store (with ``vo-rl embed`` embeddings of encoder E) instead of
-building the fixture.
+The fixture is re-rendered to ``--rate-hz`` (default 20 Hz; 10 keeps the converted store, the
+fixture of the earlier figures in docs/training.md). ``--store S --encoder E`` reuse a store
+(with ``vo-rl embed`` embeddings of encoder E) instead of building the fixture.
 
     .venv/bin/python benchmarks/bench_env.py [--size 128] [--frames 60] [--steps 600]
-        [--train-steps 2048] [--envs-per-worker 4] [--no-train] [--store S --encoder E]
+        [--rate-hz 20] [--train-steps 2048] [--envs-per-worker 4] [--no-train] [--store S --encoder E]
 """
 
 from __future__ import annotations
@@ -49,15 +50,22 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 
-def build_store(root: Path, size: int, frames: int, trajectories: int) -> str:
+def build_store(root: Path, size: int, frames: int, trajectories: int, rate_hz: float) -> str:
+    """The fixture: synthetic 10 Hz trajectories converted (``vo-data convert``), re-rendered to
+    ``rate_hz`` unless that is 10 (``vo-data upsample``), then augmented into the regime streams:
+    the stages an experiment's stores go through."""
     from vo_data.stages.augment import AugmentConfig, augment
     from vo_data.stages.convert import ConvertConfig, convert
+    from vo_data.stages.upsample import UpsampleConfig, upsample
     from vo_data.synth.writer import SynthConfig, write_synth
 
     store = root / "store.zarr"
     write_synth(root / "raw", SynthConfig(env="Bench", trajectories=trajectories, frames=frames, size=size,
                                           rate_hz=10.0, seed=0), progress=False)
     convert(root / "raw", store, ConvertConfig(), show_progress=False)
+    if rate_hz != 10.0:
+        store, converted = root / f"store_{rate_hz:g}hz.zarr", store
+        upsample(converted, store, UpsampleConfig(rate_hz=rate_hz), show_progress=False)
     augment(store, AugmentConfig(), show_progress=False)
     return str(store)
 
@@ -288,7 +296,10 @@ def peak_rss_mb() -> tuple[float, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--size", type=int, default=128, help="square image size, px")
-    ap.add_argument("--frames", type=int, default=60, help="frames per trajectory")
+    ap.add_argument("--frames", type=int, default=60, help="frames per trajectory (at 10 Hz)")
+    ap.add_argument("--rate-hz", type=float, default=20.0,
+                    help="the fixture's rate: 10 is the converted store (PNG-quantised flow), others "
+                         "re-render it (vo-data upsample), as 6 of 7 frames of a 10/20/40 Hz experiment are")
     ap.add_argument("--trajectories", type=int, default=2)
     ap.add_argument("--steps", type=int, default=600, help="env steps timed")
     ap.add_argument("--block", type=int, default=20, help="steps per alternated env/bare block")
@@ -320,12 +331,13 @@ def main() -> None:
             enc_id = read_encoder_meta(enc_dir)["encoder_id"]
             print(f"store {store}, encoder {enc_id}; {cores} cores")
         else:
-            store = build_store(tmp, args.size, args.frames, args.trajectories)
+            store = build_store(tmp, args.size, args.frames, args.trajectories, args.rate_hz)
             torch.manual_seed(0)
             enc_dir = str(tmp / "enc")
             enc_id = save_encoder(freeze(ImageEncoder()), enc_dir)
             embed_store(store, enc_dir, show_progress=False)
-            print(f"fixture: {args.trajectories} x {args.frames} frames, {args.size}x{args.size} px "
+            print(f"fixture: {args.trajectories} x {args.frames} frames at 10 Hz"
+                  f"{'' if args.rate_hz == 10.0 else f', re-rendered to {args.rate_hz:g} Hz'}, {args.size}x{args.size} px "
                   f"(built in {time.perf_counter() - t0:.1f} s); {cores} cores")
         r = bench_env(store, enc_dir, enc_id, args.steps, args.block)
         print(f"env step       {r['env_ms']:7.3f} ms   bare frontend {r['bare_ms']:7.3f} ms   "
