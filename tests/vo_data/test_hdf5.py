@@ -84,6 +84,7 @@ def test_round_trip_is_identical(which, fixture_store, upsampled_store, tmp_path
             if isinstance(arr, zarr.Array):
                 back_arr = zarr.open_group(str(back), mode="r")[key][name]
                 assert back_arr.attrs.asdict() == arr.attrs.asdict(), name
+                assert [type(c) for c in back_arr.compressors] == [type(c) for c in arr.compressors], name
     from vo_data.report import validate_store
 
     assert validate_store(str(back)) == []

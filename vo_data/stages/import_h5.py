@@ -152,8 +152,11 @@ def _copy(root, task: ImportTask, attrs: dict, t: int, h: int, w: int, data: dic
     # are created with the group and follow its marker, as in the source store
     added = [n for n in data if hdf5.COMPLETE in arr_attrs[n]]
     with_group = {n: (tuple(ds.shape), ds.dtype.newbyteorder("=")) for n, ds in data.items() if n not in added}
+    # a re-rendered trajectory gets the codecs `vo-data upsample` gives it (uncompressed flow)
+    rerendered = any(isinstance(s, dict) and s.get("name") == "upsample" for s in attrs.get("stages", []))
     group = store.begin_trajectory(root, task.key, attrs, with_group, cfg.chunk_frames,
-                                   {n: arr_attrs[n] for n in with_group})
+                                   {n: arr_attrs[n] for n in with_group},
+                                   codecs=store.RERENDERED_CODECS if rerendered else None)
     out = {n: group[n] for n in with_group}
     for n in added:
         extra = {k: v for k, v in arr_attrs[n].items() if k != hdf5.COMPLETE}
