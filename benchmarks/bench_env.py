@@ -9,7 +9,9 @@
 2. Training transitions per second of ``vo-rl train``'s PPO (paper hyperparameters except
    n_envs, and batch = one rollout) with n workers x ``--envs-per-worker`` envs each (1 worker:
    all envs in the learner's process, DummyVecEnv; n > 1: ``GroupedSubprocVecEnv``, spawn),
-   against the ideal ``min(workers, cores) / env step time``. Goal: >= 0.8 (issue 13).
+   against the ideal ``min(workers, cores) / env step time``. Goal: >= 0.8 (issue 13). The env
+   step is timed again after the training runs, and the ratios are printed a second time against
+   the mean of the two timings, which a shared host's drift in speed moves less.
    Also printed: the env step's CPU time over all its threads (the loader's prefetch thread
    decodes chunks next to the frontend: on n busy cores each worker pays it too, so
    ``n / env CPU`` is the ceiling with n workers on n cores) and the learner's CPU time per
@@ -360,6 +362,15 @@ def main() -> None:
                       f"{t['tps']:8.1f} transitions/s   ideal {ideal:8.1f}   ratio {t['tps'] / ideal:.3f}  "
                       f"(goal >= 0.8; vs n / env CPU {t['tps'] * cpu_s / min(workers, cores):.3f})"
                       + (f";  learner CPU {t['learner_cpu_ms']:.3f} ms/transition" if workers > 1 else ""))
+            # A shared host's speed drifts over minutes; timing the env step again after the
+            # training runs brackets them, and the ratio against the two timings' mean is the one
+            # that drift moves least.
+            after_s = bench_env(store, enc_dir, enc_id, args.steps, args.block)["env_ms"] / 1e3
+            step_mean = 0.5 * (step_s + after_s)
+            print(f"env step again after the training runs {after_s * 1e3:7.3f} ms (before "
+                  f"{step_s * 1e3:.3f}); against their mean: "
+                  + ", ".join(f"{w} worker{'s' if w > 1 else ''} ratio {t['tps'] * step_mean / min(w, cores):.3f}"
+                              for w, t in runs.items()))
             n_max = max(runs)
             serial = runs[n_max]["learner_cpu_ms"] / 1e3
             thread_s = r["env_thread_ms"] / 1e3
