@@ -674,14 +674,21 @@ def _chunk_dtype(arr: zarr.Array) -> np.dtype:
     return arr.dtype.newbyteorder("<") if arr.dtype.itemsize > 1 else arr.dtype
 
 
+def _check_crc32c(arr: zarr.Array, k: int, body: Any, stored: bytes) -> None:
+    """Raise the :func:`decode_error` of chunk ``k`` unless ``body``'s crc32c equals ``stored`` (4
+    bytes, little-endian, as zarr's ``crc32c`` codec writes it after the chunk's bytes)."""
+    import google_crc32c
+
+    if len(stored) != 4 or google_crc32c.value(body) != int.from_bytes(stored, "little"):
+        raise decode_error(arr, k, ValueError("Stored and computed checksum do not match"))
+
+
 def _map_raw_chunk(arr: zarr.Array, k: int, path: Path) -> np.ndarray:
     """Chunk ``k`` of an uncompressed array (codecs ``bytes`` + ``crc32c``) as a read-only view of
     its file mapped into memory, after checking its size and crc32c. The mapping is of the file's
     inode: zarr replaces a chunk by writing a new file and renaming it over the old one, so a
     rewrite under a reader leaves the reader's view as it was."""
     import mmap
-
-    import google_crc32c
 
     dtype = _chunk_dtype(arr)
     nbytes = int(np.prod(arr.chunks)) * dtype.itemsize
@@ -697,8 +704,7 @@ def _map_raw_chunk(arr: zarr.Array, k: int, path: Path) -> np.ndarray:
     except OSError as e:
         raise decode_error(arr, k, e) from None
     body = memoryview(mapped)[:nbytes]
-    if google_crc32c.value(body) != int.from_bytes(mapped[nbytes:], "little"):
-        raise decode_error(arr, k, ValueError("Stored and computed checksum do not match"))
+    _check_crc32c(arr, k, body, mapped[nbytes:])
     return np.frombuffer(body, dtype=dtype).reshape(arr.chunks)
 
 
@@ -710,8 +716,6 @@ def _read_local_chunk(arr: zarr.Array, k: int, rows: int, where: tuple[Path, Any
     zarr's read path costs more than the decode itself for these chunks (its event-loop thread,
     codec thread pool and output copy: about 1 ms per 640 px training step), and the training
     env's loader reads a chunk of every array per 8 frames."""
-    import google_crc32c
-
     root, decoder = where
     path = root / chunk_key(arr, k)
     if decoder is None:
@@ -724,8 +728,7 @@ def _read_local_chunk(arr: zarr.Array, k: int, rows: int, where: tuple[Path, Any
     except OSError as e:
         raise decode_error(arr, k, e) from None
     body = memoryview(data)[:-4]
-    if len(data) < 4 or google_crc32c.value(body) != int.from_bytes(data[-4:], "little"):
-        raise decode_error(arr, k, ValueError("Stored and computed checksum do not match"))
+    _check_crc32c(arr, k, body, data[-4:])
     out = np.empty(arr.chunks, dtype=_chunk_dtype(arr))
     try:
         decoder.decode(body, out=out)

@@ -34,6 +34,7 @@ from vo_data.errors import UserError
 from vo_data.regimes import IMAGES_GROUP, Regime
 from vo_data.stages.runner import (FAILED, SKIPPED, Outcome, StageReport, finished_frames, resolve_url,
                                    run_stage)
+from vo_data.stages.upsample import STAGE as UPSAMPLE_STAGE
 
 STAGE = "import_h5"
 DONE = "imported"
@@ -153,7 +154,7 @@ def _copy(root, task: ImportTask, attrs: dict, t: int, h: int, w: int, data: dic
     added = [n for n in data if hdf5.COMPLETE in arr_attrs[n]]
     with_group = {n: (tuple(ds.shape), ds.dtype.newbyteorder("=")) for n, ds in data.items() if n not in added}
     # a re-rendered trajectory gets the codecs `vo-data upsample` gives it (uncompressed flow)
-    rerendered = any(isinstance(s, dict) and s.get("name") == "upsample" for s in attrs.get("stages", []))
+    rerendered = any(isinstance(s, dict) and s.get("name") == UPSAMPLE_STAGE for s in attrs.get("stages", []))
     group = store.begin_trajectory(root, task.key, attrs, with_group, cfg.chunk_frames,
                                    {n: arr_attrs[n] for n in with_group},
                                    codecs=store.RERENDERED_CODECS if rerendered else None)
